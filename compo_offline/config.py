@@ -1,0 +1,330 @@
+"""Config composition (Hydra) and the typed schema every composed config is checked against.
+
+`compose(command, overrides)` builds the config of one subcommand from `conf/<command>.yaml`,
+merges it onto the schema below (a mistyped key or a wrong type is an error, not a silent
+default) and checks the values that belong together. Every failure is a `ConfigError` with a
+one-line message saying what is wrong and what is valid.
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any, Final
+
+from omegaconf import DictConfig, OmegaConf
+from omegaconf.errors import ConfigKeyError, OmegaConfBaseException, ValidationError
+
+from compo_offline.errors import UserError
+from compo_offline.resources import conf_dir
+from compo_offline.tasks import COMPOSITIONAL_CHAIN, UnknownNameError, check_element
+
+COMMANDS: Final = ("split", "collect", "train", "eval", "report", "demo")
+
+
+class ConfigError(UserError):
+    """A config the user can fix: bad override, unknown key or option, inconsistent values."""
+
+
+# --- schema -------------------------------------------------------------------------------------
+
+
+@dataclass
+class DataPaths:
+    root: str = "data"  # dataset root
+
+
+@dataclass
+class RunPaths:
+    runs: str = "runs"  # where run directories go
+
+
+@dataclass
+class DatasetConfig:
+    name: str = "expert"  # dataset type: expert, medium, warmstart, medium-replay, random
+    folder: str = "expert"  # folder below data.root
+
+
+@dataclass
+class SamplingConfig:
+    name: str = "uniform"  # uniform, compositional, restricted or smallscale
+    expert_dataset: str | None = None  # compositional: where the expert tasks' data comes from
+
+
+@dataclass
+class BCConfig:
+    kind: str = "bc"
+    learning_rate: float = 1e-3
+    adam_betas: list[float] = field(default_factory=lambda: [0.9, 0.999])
+    adam_eps: float = 1e-8
+    steps: int = 50_000  # gradient updates
+
+
+@dataclass
+class IQLConfig:
+    kind: str = "iql"
+    actor_learning_rate: float = 3e-4
+    critic_learning_rate: float = 3e-4  # also the value function's
+    adam_betas: list[float] = field(default_factory=lambda: [0.9, 0.999])
+    adam_eps: float = 1e-8
+    gamma: float = 0.99
+    tau: float = 0.005  # soft target update rate
+    n_critics: int = 2
+    expectile: float = 0.7
+    weight_temp: float = 3.0  # advantage weight exp(weight_temp * A)
+    max_weight: float = 100.0  # clip of the advantage weight
+    steps: int = 300_000  # gradient updates
+
+
+@dataclass
+class MLPNetworkConfig:
+    name: str = "mlp"
+    hidden_sizes: list[int] = field(default_factory=lambda: [256, 256])
+    activation: str = "relu"
+
+
+@dataclass
+class ModuleConfig:
+    hidden: list[int] = field(default_factory=list)  # layer widths of the module
+    interface_depth: int = -1  # layers on the module's own input before the previous output joins
+
+
+@dataclass
+class CompositionalNetworkConfig:
+    name: str = "compositional"
+    activation: str = "relu"
+    modules: dict[str, ModuleConfig] = field(default_factory=dict)  # obstacle, object, objective, robot
+
+
+@dataclass
+class PPOConfig:
+    kind: str = "ppo"
+    steps: int = 10_000_000  # environment steps over all tasks
+    steps_per_epoch: int = 16_000
+    gamma: float = 0.99
+    gae_lambda: float = 0.97
+    clip_ratio: float = 0.2
+    pi_lr: float = 1e-4
+    vf_lr: float = 1e-4
+    train_pi_iters: int = 128
+    train_v_iters: int = 128
+    target_kl: float = 0.02
+    activation: str = "tanh"
+    log_std_init: float = 0.0  # fixed log-std of the arm joints
+    gripper_log_std: float = -0.5
+    success_targets: dict[str, float] = field(default_factory=dict)  # dataset -> success rate
+
+
+@dataclass
+class SACConfig:
+    kind: str = "sac"
+    steps: int = 1_000_000  # environment steps per task
+    learning_rate: float = 1e-3
+    alpha: float = 0.2
+    polyak: float = 0.995
+    batch_size: int = 100
+    replay_size: int = 1_000_000
+    start_steps: int = 10_000
+    update_after: int = 1000
+    update_every: int = 50
+    hidden_sizes: list[int] = field(default_factory=lambda: [256, 256])
+
+
+@dataclass
+class EnvConfig:
+    horizon: int = 500
+    controller: str = "joint"
+    reward_shaping: bool = True
+    task_id_obs: bool = True
+
+
+@dataclass
+class SharedConfig:
+    """Keys of every subcommand. Group nodes typed `Any` get the schema of their chosen option."""
+
+    data: DataPaths = field(default_factory=DataPaths)
+    paths: RunPaths = field(default_factory=RunPaths)
+    dataset: DatasetConfig = field(default_factory=DatasetConfig)
+    sampling: SamplingConfig | None = None
+    algo: Any = None
+    network: Any = None
+    behaviour: Any = None
+    env: EnvConfig = field(default_factory=EnvConfig)
+    element: str | None = None
+    seed: int | None = 0
+    split_seed: int | None = 0
+    split: str | None = None
+    device: str = "auto"
+
+
+@dataclass
+class SplitConfig(SharedConfig):
+    out: str = "splits"  # output root of `compo split`
+
+
+@dataclass
+class DemoOptions:
+    out: str = "runs/demo"  # everything the demo writes goes below this folder
+
+
+@dataclass
+class DemoConfig(SharedConfig):
+    demo: DemoOptions = field(default_factory=DemoOptions)
+
+
+SCHEMAS: Final[dict[str, type[SharedConfig]]] = {
+    "split": SplitConfig,
+    "collect": SharedConfig,
+    "train": SharedConfig,
+    "eval": SharedConfig,
+    "report": SharedConfig,
+    "demo": DemoConfig,
+}
+
+# Group nodes whose schema depends on the chosen option: key -> (discriminator, options).
+OPTION_SCHEMAS: Final[dict[str, tuple[str, dict[str, type]]]] = {
+    "algo": ("kind", {"bc": BCConfig, "iql": IQLConfig}),
+    "network": ("name", {"mlp": MLPNetworkConfig, "compositional": CompositionalNetworkConfig}),
+    "behaviour": ("kind", {"ppo": PPOConfig, "sac": SACConfig}),
+}
+
+_DEVICE = re.compile(r"^(auto|cpu|cuda(:\d+)?|mps)$")
+
+
+# --- composition --------------------------------------------------------------------------------
+
+
+def compose(command: str, overrides: Sequence[str] = ()) -> DictConfig:
+    """Compose, type-check and validate the config of `command` with Hydra `overrides`."""
+    if command not in COMMANDS:
+        raise ConfigError(f"no config for command {command!r}; valid: {', '.join(COMMANDS)}")
+    raw = _hydra_compose(command, list(overrides))
+    cfg = _typed(command, raw)
+    validate(cfg, command)
+    return cfg
+
+
+def _hydra_compose(command: str, overrides: list[str]) -> DictConfig:
+    from hydra import compose as hydra_compose
+    from hydra import initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+    from hydra.errors import HydraException, MissingConfigException
+
+    for override in overrides:
+        if "=" not in override:
+            raise ConfigError(f"not an override: {override!r}; write key=value, e.g. seed=3")
+    if GlobalHydra.instance().is_initialized():
+        GlobalHydra.instance().clear()
+    try:
+        with initialize_config_dir(config_dir=str(conf_dir()), version_base="1.3"):
+            return hydra_compose(config_name=command, overrides=overrides)
+    except MissingConfigException as err:
+        group = (err.missing_cfg_file or "").rpartition("/")[0]
+        if group and err.options:
+            chosen = err.missing_cfg_file.rpartition("/")[2]  # type: ignore[union-attr]
+            raise ConfigError(
+                f"unknown {group} {chosen!r}; valid: {', '.join(sorted(err.options))}"
+            ) from None
+        raise ConfigError(_one_line(str(err))) from None
+    except HydraException as err:
+        message = _one_line(str(err))
+        unknown = re.match(r"Could not override '([^']+)'", message)
+        if unknown:
+            raise _unknown_key(command, overrides, unknown[1]) from None
+        raise ConfigError(f"bad override: {message}") from None
+
+
+def _unknown_key(command: str, overrides: list[str], dotted: str) -> ConfigError:
+    """Name the valid keys beside an unknown one (composes again without the bad override)."""
+    rest = [o for o in overrides if o.partition("=")[0].lstrip("+~") != dotted]
+    parent = dotted.rpartition(".")[0]
+    try:
+        base = _hydra_compose(command, rest)
+    except ConfigError:
+        return ConfigError(f"unknown config key {dotted!r}")
+    node = OmegaConf.select(base, parent) if parent else base
+    if not isinstance(node, DictConfig):
+        return ConfigError(f"unknown config key {dotted!r}: {parent!r} has no keys")
+    where = f" in {parent}" if parent else ""
+    return ConfigError(
+        f"unknown config key {dotted!r}{where}; valid: {', '.join(map(str, node.keys()))}"
+    )
+
+
+def _one_line(message: str) -> str:
+    lines = [line.strip() for line in message.splitlines() if line.strip()]
+    return "; ".join(line for line in lines if not line.startswith("See https://"))
+
+
+def _typed(command: str, raw: DictConfig) -> DictConfig:
+    schema = OmegaConf.structured(SCHEMAS[command])
+    for key, (discriminator, options) in OPTION_SCHEMAS.items():
+        node = raw.get(key)
+        if node is None:
+            continue
+        choice = node.get(discriminator) if isinstance(node, DictConfig) else None
+        if choice not in options:
+            raise ConfigError(
+                f"{key}.{discriminator}={choice!r} is not known; valid: {', '.join(options)}"
+            )
+        schema[key] = OmegaConf.structured(options[choice])
+    try:
+        cfg = OmegaConf.merge(schema, raw)
+        OmegaConf.resolve(cfg)
+    except ConfigKeyError as err:
+        parent, _, key = (err.full_key or "").rpartition(".")
+        where = f" in {parent}" if parent else ""
+        valid = _keys_at(schema, parent)
+        raise ConfigError(f"unknown config key {err.full_key!r}{where}; valid: {valid}") from None
+    except ValidationError as err:
+        first = str(err).splitlines()[0]
+        raise ConfigError(f"{err.full_key}: {first}") from None
+    except OmegaConfBaseException as err:
+        raise ConfigError(_one_line(str(err))) from None
+    assert isinstance(cfg, DictConfig)
+    return cfg
+
+
+def _keys_at(schema: DictConfig, dotted: str) -> str:
+    node = OmegaConf.select(schema, dotted) if dotted else schema
+    return ", ".join(node.keys()) if isinstance(node, DictConfig) else "(none)"
+
+
+def validate(cfg: DictConfig, command: str) -> None:
+    """Check the values that the schema's types cannot: names, element needs, seeds, device."""
+    from compo_offline.splits import ELEMENT_FAMILIES, SplitError, canonical_family
+
+    try:
+        if cfg.element is not None:
+            check_element(cfg.element)
+        if cfg.sampling is not None:
+            family = canonical_family(cfg.sampling.name)
+            needs_element = family in ELEMENT_FAMILIES
+            # `compo split` without element= writes every element; the others need one.
+            if needs_element and cfg.element is None and command != "split" and cfg.split is None:
+                raise ConfigError(f"sampling={family} needs element=<one of the 16 elements>")
+            if cfg.element is not None and not needs_element:
+                raise ConfigError(
+                    f"element={cfg.element} applies only to sampling=restricted or smallscale, "
+                    f"not {family}"
+                )
+    except (UnknownNameError, SplitError) as err:
+        raise ConfigError(str(err)) from None
+    for key in ("seed", "split_seed"):
+        if cfg[key] is not None and cfg[key] < 0:
+            raise ConfigError(f"{key} must be >= 0, got {cfg[key]}")
+    if not _DEVICE.match(cfg.device):
+        raise ConfigError(f"device={cfg.device!r}; valid: auto, cpu, cuda, cuda:<n>, mps")
+    network = cfg.get("network")
+    if isinstance(network, DictConfig) and network.name == "compositional":
+        modules = set(network.modules)
+        if modules != set(COMPOSITIONAL_CHAIN):
+            raise ConfigError(
+                f"network.modules must be exactly {', '.join(COMPOSITIONAL_CHAIN)}; got {', '.join(modules)}"
+            )
+
+
+def to_yaml(cfg: DictConfig) -> str:
+    """The resolved config as YAML (what `compo config` prints and run directories store)."""
+    return OmegaConf.to_yaml(cfg, resolve=True)

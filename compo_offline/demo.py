@@ -1,0 +1,56 @@
+"""`compo demo`: the whole pipeline, small, in minutes; stages that do not exist yet are skipped.
+
+A skipped stage is reported as skipped: the demo never fakes a stage's output.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from compo_offline.splits import FAMILIES, check_split_file, write_splits
+
+
+@dataclass(frozen=True)
+class StageResult:
+    """What one pipeline stage of the demo did."""
+
+    stage: str
+    ran: bool
+    detail: str
+
+    def line(self) -> str:
+        """One summary line for the terminal."""
+        return f"{'done   ' if self.ran else 'skipped'}  {self.stage:<8} {self.detail}"
+
+
+def _demo_split(cfg: Any, out: Path) -> str:
+    seed = 0 if cfg.seed is None else cfg.seed
+    paths = write_splits(out / "splits", FAMILIES, seeds=[seed])
+    for path in paths:
+        check_split_file(path)
+    return f"wrote and checked {len(paths)} split lists (seed {seed}) in {out / 'splits'}"
+
+
+# Pipeline order; None marks a stage that is not implemented yet.
+STAGES: dict[str, Callable[[Any, Path], str] | None] = {
+    "split": _demo_split,
+    "collect": None,
+    "train": None,
+    "eval": None,
+    "report": None,
+}
+
+
+def run_demo(cfg: Any) -> list[StageResult]:
+    """Run every implemented stage on tiny sizes below `cfg.demo.out`; report the skipped ones."""
+    out = Path(cfg.demo.out)
+    results = []
+    for stage, run in STAGES.items():
+        if run is None:
+            results.append(StageResult(stage, False, "not implemented yet"))
+        else:
+            results.append(StageResult(stage, True, run(cfg, out)))
+    return results

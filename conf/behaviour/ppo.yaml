@@ -1,0 +1,19 @@
+# Multi-task PPO with the compositional actor-critic (CompoSuite-spinningup settings), the
+# behaviour agent of the expert, medium and medium-replay datasets.
+kind: ppo
+steps: 10000000       # environment steps over all tasks (625 epochs of 16,000)
+steps_per_epoch: 16000
+gamma: 0.99
+gae_lambda: 0.97
+clip_ratio: 0.2
+pi_lr: 1.0e-4
+vf_lr: 1.0e-4
+train_pi_iters: 128
+train_v_iters: 128
+target_kl: 0.02
+activation: tanh
+log_std_init: 0.0     # fixed (not learned) log-std of the arm joints
+gripper_log_std: -0.5
+success_targets:      # per-task success at which a snapshot is saved for each dataset
+  medium: 0.3
+  expert: 0.9

@@ -1,0 +1,6 @@
+# compo collect
+defaults:
+  - shared
+  - _self_
+  - experiment: null
+  - debug: null

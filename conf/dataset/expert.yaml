@@ -1,0 +1,2 @@
+name: expert
+folder: expert

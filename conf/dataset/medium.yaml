@@ -1,0 +1,2 @@
+name: medium
+folder: medium

@@ -1,0 +1,3 @@
+# The 2023 release's random-like data; distinct from warmstart.
+name: random
+folder: random

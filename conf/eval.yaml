@@ -1,0 +1,6 @@
+# compo eval
+defaults:
+  - shared
+  - _self_
+  - experiment: null
+  - debug: null

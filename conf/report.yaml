@@ -1,0 +1,6 @@
+# compo report
+defaults:
+  - shared
+  - _self_
+  - experiment: null
+  - debug: null

@@ -1,0 +1,3 @@
+# Published folder name for uniform.
+defaults:
+  - uniform

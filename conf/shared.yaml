@@ -1,0 +1,19 @@
+# Keys shared by every subcommand, so that the commands compose (one override means the same
+# thing to `split`, `collect`, `train`, `eval` and `report`).
+defaults:
+  - dataset: expert
+  - sampling: uniform
+  - network: mlp     # before algo: cp_bc / cp_iql override it
+  - algo: bc
+  - behaviour: ppo
+  - env: composuite
+
+data:
+  root: data          # dataset root: <data.root>/<dataset folder>/<Task>/data.hdf5
+paths:
+  runs: runs          # run directories: <paths.runs>/<dataset>/<sampling>[-<element>]/<algo>/seed_<n>/
+element: null         # held / restricted element for sampling=restricted|smallscale (e.g. IIWA)
+seed: 0               # experiment seed: split choice, initialisation and data sampling
+split_seed: ${seed}   # split list seed; as in the paper, the experiment seed picks it
+split: null           # path to any published-format split file; overrides sampling and split_seed
+device: auto          # auto (CUDA when available, else CPU) | cpu | cuda | cuda:<n>

@@ -1,0 +1,6 @@
+# compo train
+defaults:
+  - shared
+  - _self_
+  - experiment: null
+  - debug: null
