@@ -16,7 +16,7 @@ from compo_offline.errors import UserError
 
 app = typer.Typer(
     name="compo",
-    help="Offline compositional RL on the 256 CompoSuite tasks: split, collect, train, eval, report.",
+    help="Offline compositional RL on the 256 CompoSuite tasks.",
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
@@ -25,14 +25,22 @@ app = typer.Typer(
 
 Overrides = Annotated[
     list[str] | None,
-    typer.Argument(help="Hydra overrides, e.g. sampling=restricted element=IIWA seed=3.", show_default=False),
+    typer.Argument(
+        help="Hydra overrides, e.g. sampling=restricted element=IIWA seed=3.", show_default=False
+    ),
 ]
 Multirun = Annotated[
     bool, typer.Option("--multirun", "-m", help="Sweep over comma-separated override values.")
 ]
-DatasetOpt = Annotated[str | None, typer.Option("--dataset", help="Same as dataset=...", show_default=False)]
-SamplingOpt = Annotated[str | None, typer.Option("--sampling", help="Same as sampling=...", show_default=False)]
-ElementOpt = Annotated[str | None, typer.Option("--element", help="Same as element=...", show_default=False)]
+DatasetOpt = Annotated[
+    str | None, typer.Option("--dataset", help="Same as dataset=...", show_default=False)
+]
+SamplingOpt = Annotated[
+    str | None, typer.Option("--sampling", help="Same as sampling=...", show_default=False)
+]
+ElementOpt = Annotated[
+    str | None, typer.Option("--element", help="Same as element=...", show_default=False)
+]
 SeedOpt = Annotated[int | None, typer.Option("--seed", help="Same as seed=...", show_default=False)]
 AlgoOpt = Annotated[str | None, typer.Option("--algo", help="Same as algo=...", show_default=False)]
 
@@ -54,7 +62,7 @@ def _user_errors(func: F) -> F:
 
 
 def merge_shorthands(overrides: list[str] | None, **options: object) -> list[str]:
-    """Append `key=value` for each option given; an option that contradicts an override is an error."""
+    """Append `key=value` for each option given; contradicting an override is an error."""
     from compo_offline.config import ConfigError
 
     merged = list(overrides or [])
@@ -87,7 +95,9 @@ def split(
     sampling: SamplingOpt = None,
     element: ElementOpt = None,
     seed: SeedOpt = None,
-    out: Annotated[str | None, typer.Option("--out", help="Same as out=...", show_default=False)] = None,
+    out: Annotated[
+        str | None, typer.Option("--out", help="Same as out=...", show_default=False)
+    ] = None,
     multirun: Multirun = False,
 ) -> None:
     """Write train / zero-shot task lists, or check split files with --check FILE...
@@ -101,9 +111,9 @@ def split(
         if not overrides:
             raise UserError("--check needs one or more split files: compo split --check FILE...")
         failed = 0
-        for path in overrides:
+        for file in overrides:
             try:
-                typer.echo(check_split_file(path).summary())
+                typer.echo(check_split_file(file).summary())
             except SplitError as err:
                 typer.echo(f"FAIL {err}", err=True)
                 failed += 1
@@ -116,8 +126,8 @@ def split(
     from compo_offline.splits import run_split
 
     args = merge_shorthands(overrides, sampling=sampling, element=element, seed=seed, out=out)
-    for path in run_split(compose("split", args)):
-        typer.echo(str(path))
+    for written in run_split(compose("split", args)):
+        typer.echo(str(written))
 
 
 def _not_implemented(command: str) -> None:
@@ -151,9 +161,13 @@ def _config_command(name: str, summary: str) -> None:
     app.command(name)(command)
 
 
-_config_command("collect", "Collect an offline dataset with behaviour agents (not implemented yet).")
+_config_command(
+    "collect", "Collect an offline dataset with behaviour agents (not implemented yet)."
+)
 _config_command("train", "Train an offline agent: bc, iql, cp_bc, cp_iql (not implemented yet).")
-_config_command("eval", "Evaluate a trained agent online on train and zero-shot tasks (not implemented yet).")
+_config_command(
+    "eval", "Evaluate a trained agent online on train and zero-shot tasks (not implemented yet)."
+)
 _config_command("report", "Write paper-style result tables and plots (not implemented yet).")
 
 

@@ -94,7 +94,9 @@ class ModuleConfig:
 class CompositionalNetworkConfig:
     name: str = "compositional"
     activation: str = "relu"
-    modules: dict[str, ModuleConfig] = field(default_factory=dict)  # obstacle, object, objective, robot
+    modules: dict[str, ModuleConfig] = field(
+        default_factory=dict
+    )  # obstacle, object, objective, robot
 
 
 @dataclass
@@ -288,7 +290,7 @@ def _typed(command: str, raw: DictConfig) -> DictConfig:
 
 def _keys_at(schema: DictConfig, dotted: str) -> str:
     node = OmegaConf.select(schema, dotted) if dotted else schema
-    return ", ".join(node.keys()) if isinstance(node, DictConfig) else "(none)"
+    return ", ".join(map(str, node.keys())) if isinstance(node, DictConfig) else "(none)"
 
 
 def validate(cfg: DictConfig, command: str) -> None:
@@ -321,7 +323,8 @@ def validate(cfg: DictConfig, command: str) -> None:
         modules = set(network.modules)
         if modules != set(COMPOSITIONAL_CHAIN):
             raise ConfigError(
-                f"network.modules must be exactly {', '.join(COMPOSITIONAL_CHAIN)}; got {', '.join(modules)}"
+                f"network.modules must be exactly {', '.join(COMPOSITIONAL_CHAIN)}; "
+                f"got {', '.join(sorted(modules))}"
             )
 
 

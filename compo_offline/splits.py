@@ -213,7 +213,9 @@ def parse_split(data: object, source: str = "split") -> Split:
         raise SplitError(f"{source}: expected a JSON object with 'train' and 'test' lists")
     unknown = sorted(set(data) - set(SPLIT_KEYS))
     if unknown:
-        raise SplitError(f"{source}: unknown key {unknown[0]!r}; valid keys: {', '.join(SPLIT_KEYS)}")
+        raise SplitError(
+            f"{source}: unknown key {unknown[0]!r}; valid keys: {', '.join(SPLIT_KEYS)}"
+        )
     lists: dict[str, tuple[Task, ...]] = {}
     for key in SPLIT_KEYS:
         if key not in data:
@@ -303,13 +305,13 @@ def check_split(split: Split, family: str, element: str | None = None) -> None:
                 raise SplitError(f"test task {task} does not contain {element}")
     if family == "restricted":
         assert element is not None
-        expect_count("train", split.train, NUM_TRAIN_RESTRICTED)
-        expect_count("test", split.test, len(tasks_with(element)) - 1)
         holding = [t for t in split.train if element in t]
         if len(holding) != 1:
             raise SplitError(
                 f"train has {len(holding)} tasks with {element}; restricted needs exactly 1"
             )
+        expect_count("train", split.train, NUM_TRAIN_RESTRICTED)
+        expect_count("test", split.test, len(tasks_with(element)) - 1)
     if family == "smallscale":
         assert element is not None
         for task in split.train:

@@ -7,6 +7,7 @@ one-hot slot orders of the original benchmark and the index ranges of the 93-dim
 
 from __future__ import annotations
 
+import builtins
 import difflib
 import itertools
 from collections.abc import Iterable, Sequence
@@ -106,7 +107,7 @@ class Task:
         """(robot, object, obstacle, objective)."""
         return (self.robot, self.object, self.obstacle, self.objective)
 
-    def __contains__(self, element: object) -> bool:
+    def __contains__(self, element: builtins.object) -> bool:  # the field `object` shadows it
         return element in self.elements
 
     def __str__(self) -> str:
@@ -126,7 +127,9 @@ class Task:
         elif isinstance(value, Sequence) and not isinstance(value, (bytes, bytearray)):
             parts = value
         else:
-            raise UnknownNameError(f"not a task: {value!r}; expected a name like IIWA_Box_None_PickPlace")
+            raise UnknownNameError(
+                f"not a task: {value!r}; expected a name like IIWA_Box_None_PickPlace"
+            )
         if len(parts) != 4:
             raise UnknownNameError(
                 f"not a task: {value!r}; expected robot_object_obstacle_objective, "
@@ -253,4 +256,3 @@ def observation_layout(task_id_obs: bool = True) -> ObservationLayout:
 OBS_DIM: Final = observation_layout(True).dim
 OBS_DIM_NO_TASK_IDS: Final = observation_layout(False).dim
 ACTION_DIM: Final = 8
-

@@ -1,0 +1,162 @@
+"""The `compo` CLI through typer's CliRunner, and its start-up imports in a subprocess."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from compo_offline.cli import app
+from compo_offline.config import compose
+from compo_offline.demo import run_demo
+from compo_offline.resources import splits_dir
+
+COMMANDS = ("split", "collect", "train", "eval", "report", "data", "demo", "config")
+
+
+def test_help_lists_every_command(runner: CliRunner) -> None:
+    result = runner.invoke(app, ["--help"])
+    assert result.exit_code == 0
+    for command in COMMANDS:
+        assert command in result.output
+
+
+def test_split_writes_one_selected_file(runner: CliRunner, tmp_path: Path) -> None:
+    result = runner.invoke(
+        app, ["split", "sampling=restricted", "element=IIWA", "seed=3", f"out={tmp_path}"]
+    )
+    assert result.exit_code == 0, result.output
+    written = tmp_path / "restricted" / "IIWA_split_3.json"
+    assert result.output.split() == [str(written)]
+    assert written.read_bytes() == (splits_dir() / "restricted/IIWA_split_3.json").read_bytes()
+
+
+def test_split_without_sampling_writes_every_family(runner: CliRunner, tmp_path: Path) -> None:
+    result = runner.invoke(app, ["split", "--seed", "1", "--out", str(tmp_path)])
+    assert result.exit_code == 0, result.output
+    assert len(result.output.split()) == 1 + 1 + 16 + 16
+    result = runner.invoke(app, ["split", "element=Trashcan", "seed=2", f"out={tmp_path / 'e'}"])
+    assert sorted(
+        Path(p).relative_to(tmp_path / "e").as_posix() for p in result.output.split()
+    ) == [
+        "restricted/Trashcan_split_2.json",
+        "smallscale/Trashcan_split_2.json",
+    ]
+
+
+def test_split_accepts_the_published_family_names(runner: CliRunner, tmp_path: Path) -> None:
+    result = runner.invoke(
+        app, ["split", "sampling=holdout", "element=Box", "seed=1", f"out={tmp_path}"]
+    )
+    assert result.exit_code == 0, result.output
+    assert (tmp_path / "restricted/Box_split_1.json").is_file()
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["split", "sampling=restricted", "element=iiwa"], "unknown element 'iiwa'"),
+        (["split", "sampling=uniform", "element=IIWA"], "applies only to sampling=restricted or smallscale"),
+        (["split", "sampling=random"], "unknown sampling 'random'; valid: compositional, default"),
+        (["split", "--seed", "1", "seed=2"], "--seed 1 conflicts with the override seed=2"),
+        (["split", "--check"], "--check needs one or more split files"),
+        (["train", "algo=foo"], "unknown algo 'foo'; valid: bc, cp_bc, cp_iql, iql"),
+        (["train", "--dataset", "medium", "dataset=expert"], "--dataset medium conflicts with the override dataset=expert"),
+        (["train", "-m", "seed=0,1"], "--multirun: sweeps are not implemented yet"),
+        (["config", "fit"], "no config for command 'fit'"),
+    ],
+)  # fmt: skip
+def test_user_errors_are_one_line_and_exit_2(
+    runner: CliRunner, args: list[str], message: str
+) -> None:
+    result = runner.invoke(app, args)
+    assert result.exit_code == 2
+    lines = result.output.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: ")
+    assert message in lines[0]
+    assert "Traceback" not in result.output
+
+
+def test_check_prints_one_line_per_file(runner: CliRunner, published_splits: Path) -> None:
+    files = [
+        splits_dir() / "compositional/split_0.json",
+        published_splits / "holdout/IIWA_split_0.json",
+    ]
+    result = runner.invoke(app, ["split", "--check", *map(str, files)])
+    assert result.exit_code == 0, result.output
+    assert result.output.splitlines() == [
+        f"ok  {files[0]}: compositional, train 224 (76 expert), test 32",
+        f"ok  {files[1]}: restricted (IIWA), train 56, test 63",
+    ]
+
+
+def test_check_fails_on_a_bad_file_and_names_it(runner: CliRunner, tmp_path: Path) -> None:
+    good = splits_dir() / "uniform/split_0.json"
+    bad = tmp_path / "uniform" / "split_0.json"
+    bad.parent.mkdir()
+    data = json.loads(good.read_text())
+    data["test"].append(data["train"][0])
+    bad.write_text(json.dumps(data))
+    result = runner.invoke(app, ["split", "--check", str(good), str(bad)])
+    assert result.exit_code == 1
+    task = "_".join(data["train"][0])
+    assert f"FAIL {bad}: task {task} is in both train and test" in result.output
+    assert "1 of 2 split files failed the checks" in result.output
+
+
+@pytest.mark.parametrize("command", ["collect", "train", "eval", "report", "data"])
+def test_unbuilt_commands_say_so_and_fail(runner: CliRunner, command: str) -> None:
+    result = runner.invoke(app, [command])
+    assert result.exit_code == 1
+    assert f"compo {command}: not implemented yet" in result.output
+
+
+def test_config_prints_the_composed_config(runner: CliRunner) -> None:
+    result = runner.invoke(app, ["config", "train", "algo=iql", "seed=5"])
+    assert result.exit_code == 0, result.output
+    assert "kind: iql" in result.output and "split_seed: 5" in result.output
+
+
+def test_shorthands_equal_overrides(runner: CliRunner) -> None:
+    from compo_offline.cli import merge_shorthands
+
+    assert merge_shorthands(["seed=1"], dataset="medium", seed=1) == ["seed=1", "dataset=medium"]
+    assert compose("train", merge_shorthands([], dataset="medium")) == compose(
+        "train", ["dataset=medium"]
+    )
+
+
+def test_demo_runs_the_split_stage_and_reports_the_skipped_ones(tmp_path: Path) -> None:
+    results = run_demo(compose("demo", [f"paths.runs={tmp_path}"]))
+    assert [(r.stage, r.ran) for r in results] == [
+        ("split", True), ("collect", False), ("train", False), ("eval", False), ("report", False),
+    ]  # fmt: skip
+    assert len(list((tmp_path / "demo" / "splits").glob("*/*.json"))) == 34
+    assert all(r.detail == "not implemented yet" for r in results if not r.ran)
+
+
+_IMPORT_PROBE = """
+import sys
+from compo_offline.cli import app
+app({args!r}, standalone_mode=False)
+heavy = sorted(m for m in ("torch", "mujoco", "robosuite") if m in sys.modules)
+print("HEAVY=" + ",".join(heavy))
+"""
+
+
+@pytest.mark.parametrize(
+    "args",
+    [["--help"], ["split", "sampling=uniform", "seed=0", "out=OUT"], ["split", "--check", "FILE"]],
+)
+def test_help_and_split_do_not_import_torch_or_mujoco(args: list[str], tmp_path: Path) -> None:
+    args = [a.replace("OUT", str(tmp_path)) for a in args]
+    args = [str(splits_dir() / "uniform/split_0.json") if a == "FILE" else a for a in args]
+    probe = _IMPORT_PROBE.format(args=args)
+    result = subprocess.run(
+        [sys.executable, "-c", probe], capture_output=True, text=True, check=False
+    )
+    assert "HEAVY=\n" in result.stdout, result.stdout + result.stderr

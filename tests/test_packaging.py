@@ -1,0 +1,72 @@
+"""A non-editable install carries conf/ and splits/: build the wheel and run `compo` from it."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import zipfile
+from pathlib import Path
+
+import pytest
+
+
+@pytest.fixture(scope="module")
+def wheel(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    repo = Path(__file__).resolve().parent.parent
+    out = tmp_path_factory.mktemp("wheel")
+    subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "wheel",
+            "--no-deps",
+            "--no-build-isolation",
+            "-q",
+            "-w",
+            str(out),
+            str(repo),
+        ],
+        check=True,
+        capture_output=True,
+    )
+    (built,) = out.glob("compo_offline-*.whl")
+    return built
+
+
+def test_wheel_holds_configs_splits_and_the_console_script(wheel: Path) -> None:
+    with zipfile.ZipFile(wheel) as archive:
+        names = set(archive.namelist())
+        entry_points = next(n for n in names if n.endswith("entry_points.txt"))
+        assert "compo = compo_offline.cli:main" in archive.read(entry_points).decode()
+    for member in ("conf/train.yaml", "conf/algo/cp_iql.yaml", "splits/uniform/split_0.json",
+                   "splits/restricted/Trashcan_split_9.json"):  # fmt: skip
+        assert f"compo_offline/{member}" in names
+    assert sum(n.startswith("compo_offline/splits/") for n in names) == 340
+
+
+def test_compo_runs_from_the_unpacked_wheel(wheel: Path, tmp_path: Path) -> None:
+    site = tmp_path / "site"
+    with zipfile.ZipFile(wheel) as archive:
+        archive.extractall(site)
+    env = {**os.environ, "PYTHONPATH": str(site)}
+    shipped = site / "compo_offline/splits/compositional/split_3.json"
+
+    def compo(*args: str) -> subprocess.CompletedProcess[str]:
+        return subprocess.run(
+            [sys.executable, "-m", "compo_offline", *args],
+            cwd=tmp_path, env=env, capture_output=True, text=True, check=False,
+        )  # fmt: skip
+
+    located = subprocess.run(
+        [sys.executable, "-c", "import compo_offline.resources as r; print(r.conf_dir())"],
+        cwd=tmp_path, env=env, capture_output=True, text=True, check=True,
+    )  # fmt: skip
+    assert Path(located.stdout.strip()) == site / "compo_offline/conf"
+    checked = compo("split", "--check", str(shipped))
+    assert checked.returncode == 0, checked.stderr
+    assert checked.stdout.startswith(f"ok  {shipped}: compositional")
+    config = compo("config", "train", "algo=cp_bc")
+    assert config.returncode == 0, config.stderr
+    assert "name: compositional" in config.stdout
