@@ -214,7 +214,7 @@ def _hydra_compose(command: str, overrides: list[str]) -> DictConfig:
     from hydra.errors import HydraException, MissingConfigException
 
     for override in overrides:
-        if "=" not in override:
+        if "=" not in override and not override.startswith("~"):  # ~key deletes a key
             raise ConfigError(f"not an override: {override!r}; write key=value, e.g. seed=3")
     if GlobalHydra.instance().is_initialized():
         GlobalHydra.instance().clear()
