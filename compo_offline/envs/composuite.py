@@ -20,6 +20,7 @@ import gymnasium
 import mujoco
 import numpy as np
 
+from compo_offline.envs.control import run_substeps
 from compo_offline.envs.models import OBJECTS, OBSTACLE_POSES, OBSTACLES, compile_task, goal_position
 from compo_offline.envs.rewards import OBJECTIVE_REWARDS, RewardState, push_lifted
 from compo_offline.errors import UserError
@@ -29,7 +30,7 @@ SUBSTEPS: Final = 25
 JOINT_DELTA: Final = 0.05  # rad per unit action (JOINT_POSITION output range)
 KP: Final = 50.0
 KD: Final = 2.0 * math.sqrt(KP)  # critically damped
-GRIPPER_SPEED: Final = 0.01  # per substep, robosuite 1.4
+GRIPPER_SPEED: Final = 0.01  # per substep: robosuite 1.4's 0.25 per env step
 OPEN_FINGERS: Final = (0.020833, -0.020833)  # (l, r) finger joint positions
 MAX_PLACEMENT_TRIES: Final = 5000
 BIN1_REFERENCE: Final = (0.1, -0.26, 0.8)
@@ -152,8 +153,20 @@ class CompoSuiteEnv(gymnasium.Env[np.ndarray, np.ndarray]):
         self._gripper_state = np.zeros(2)
         self._force = np.zeros(model.nv)
         self._mass_force = np.zeros(model.nv)
+        self._check_contiguous()
         self._timestep = 0
         self._episode_over = True
+
+    def _check_contiguous(self) -> None:
+        """The compiled loop addresses the arm and gripper by start index and length."""
+        for name, indices in [
+            ("arm qpos", self._arm_qpos),
+            ("arm dofs", self._arm_dof),
+            ("arm actuators", self._arm_act),
+            ("gripper actuators", self._grip_act),
+        ]:
+            if not np.array_equal(indices, np.arange(indices[0], indices[0] + len(indices))):
+                raise RuntimeError(f"{self.task}: {name} are not contiguous: {indices}")
 
     # --- episode --------------------------------------------------------------------------------
 
@@ -218,21 +231,31 @@ class CompoSuiteEnv(gymnasium.Env[np.ndarray, np.ndarray]):
         return self._observation(), reward, terminated, truncated, {"success": success}
 
     def _simulate(self, a: np.ndarray) -> None:
-        model, data = self.model, self.data
-        arm_q, arm_v = self._arm_qpos, self._arm_dof
-        goal = data.qpos[arm_q] + JOINT_DELTA * a[:7]
-        grip_step = GRIPPER_SPEED * np.sign(a[7]) * np.array([1.0, -1.0])
-        force, mass_force, ctrl = self._force, self._mass_force, data.ctrl
-        for _ in range(SUBSTEPS):
-            mujoco.mj_step1(model, data)
-            # τ = M(q)·(kp·(q_goal − q) − kd·q̇) + bias, on the arm rows of the full mass matrix
-            force[arm_v] = KP * (goal - data.qpos[arm_q]) - KD * data.qvel[arm_v]
-            mujoco.mj_mulM(model, data, mass_force, force)
-            torque = mass_force[arm_v] + data.qfrc_bias[arm_v]
-            ctrl[self._arm_act] = np.clip(torque, self._torque_low, self._torque_high)
-            self._gripper_state = np.clip(self._gripper_state + grip_step, -1.0, 1.0)
-            ctrl[self._grip_act] = self._grip_mid + self._grip_half * self._gripper_state
-            mujoco.mj_step2(model, data)
+        goal = self.data.qpos[self._arm_qpos] + JOINT_DELTA * a[:7]
+        run_substeps(
+            self.model._address,
+            self.data._address,
+            SUBSTEPS,
+            self.data.qpos,
+            self.data.qvel,
+            self.data.qfrc_bias,
+            self.data.ctrl,
+            self._force,
+            self._mass_force,
+            int(self._arm_qpos[0]),
+            int(self._arm_dof[0]),
+            int(self._arm_act[0]),
+            goal,
+            KP,
+            KD,
+            self._torque_low,
+            self._torque_high,
+            int(self._grip_act[0]),
+            self._gripper_state,
+            GRIPPER_SPEED * float(np.sign(a[7])),
+            self._grip_mid,
+            self._grip_half,
+        )
 
     # --- observation and reward -----------------------------------------------------------------
 
