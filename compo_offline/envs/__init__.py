@@ -6,6 +6,7 @@ robosuite are imported only when an environment is built.
 
 from __future__ import annotations
 
+import os
 from typing import TYPE_CHECKING, Any
 
 import gymnasium
@@ -16,6 +17,9 @@ if TYPE_CHECKING:
     from compo_offline.envs.composuite import CompoSuiteEnv
 
 ENV_NAMESPACE = "compo"
+
+# Offscreen frames without a display; MuJoCo reads this when it is first imported.
+os.environ.setdefault("MUJOCO_GL", "egl")
 
 
 def env_id(task: str | Task) -> str:

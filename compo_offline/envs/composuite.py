@@ -70,6 +70,15 @@ def _relative(
     return rel_pos, q[[1, 2, 3, 0]]
 
 
+def _uniform(rng: np.random.Generator, low: float, high: float) -> float:
+    """low + (high − low)·U[0, 1), as legacy numpy's `uniform`, which the original sampler used.
+
+    For the Plate beside a wall the bounds cross (0.16 > 0.14); this still draws between them,
+    where `Generator.uniform` would raise.
+    """
+    return low + (high - low) * float(rng.random())
+
+
 class CompoSuiteEnv(gymnasium.Env[np.ndarray, np.ndarray]):
     """A CompoSuite task: 8-dim joint-delta + gripper actions, 93-dim (or 77-dim) observations."""
 
@@ -197,9 +206,8 @@ class CompoSuiteEnv(gymnasium.Env[np.ndarray, np.ndarray]):
         z = BIN1_REFERENCE[2] + OBJECT_Z_OFFSET - shape.bottom
         obstacle = OBSTACLES.get(self.task.obstacle)
         for _ in range(MAX_PLACEMENT_TRIES):
-            # uniform(low, high) without reordering: for the Plate the bounds cross, as in the original
-            x = self.np_random.uniform(low=x_low + hr, high=0.1 - hr) + BIN1_REFERENCE[0]
-            y = self.np_random.uniform(low=-0.125 + hr, high=0.125 - hr) + BIN1_REFERENCE[1]
+            x = _uniform(self.np_random, x_low + hr, 0.1 - hr) + BIN1_REFERENCE[0]
+            y = _uniform(self.np_random, -0.125 + hr, 0.125 - hr) + BIN1_REFERENCE[1]
             if obstacle is not None:
                 (ox, oy, oz), _ = OBSTACLE_POSES[self.task.obstacle]
                 close = math.hypot(x - ox, y - oy) <= obstacle.horizontal_radius + hr
@@ -223,9 +231,9 @@ class CompoSuiteEnv(gymnasium.Env[np.ndarray, np.ndarray]):
         self._simulate(a)
         self._timestep += 1
 
-        state = self._reward_state(float(a[7]))
-        reward, success = self._reward_fn(state)
-        terminated = self.task.objective == "Push" and push_lifted(float(state.obj_pos[2]))
+        reward, success = self.current_reward(float(a[7]))
+        obj_z = float(self.data.xpos[self._obj_body][2])
+        terminated = self.task.objective == "Push" and push_lifted(obj_z)
         truncated = self._timestep >= self.horizon
         self._episode_over = terminated or truncated
         return self._observation(), reward, terminated, truncated, {"success": success}
@@ -272,9 +280,14 @@ class CompoSuiteEnv(gymnasium.Env[np.ndarray, np.ndarray]):
             self._contact(obj, a, g1, g2) and self._contact(obj, b, g1, g2) for a, b in self._grasp_pairs
         )
 
-    def _reward_state(self, gripper_action: float) -> RewardState:
+    def current_reward(self, gripper_action: float = 0.0) -> tuple[float, bool]:
+        """Reward and success of the simulator state as it is now (after a step or mj_forward).
+
+        `gripper_action` is the gripper entry of the action that led here (Trashcan's drop term
+        reads its sign).
+        """
         data = self.data
-        return RewardState(
+        state = RewardState(
             obj_pos=data.xpos[self._obj_body].copy(),
             grip_pos=data.site_xpos[self._grip_site].copy(),
             grasp=self._grasping(),
@@ -282,6 +295,7 @@ class CompoSuiteEnv(gymnasium.Env[np.ndarray, np.ndarray]):
             hand_z_axis=data.xmat[self._hand_body].reshape(3, 3)[:, 2].copy(),
             gripper_action=gripper_action,
         )
+        return self._reward_fn(state)
 
     def _observation(self) -> np.ndarray:
         data = self.data
