@@ -206,6 +206,13 @@ class ObservationLayout:
     dim: int
     task_id_obs: bool
 
+    @property
+    def task_id_slice(self) -> slice:
+        """The 16 task-id entries: the object, robot, obstacle and objective blocks."""
+        if not self.task_id_obs:
+            raise ValueError("this layout has no task ids (task_id_obs=False)")
+        return slice(self.groups["object_id"].start, self.groups["subtask_id"].stop)
+
     def one_hot_slice(self, axis: str) -> slice:
         """Slice of the one-hot block of `axis` (robot, object, obstacle or objective)."""
         if not self.task_id_obs:
@@ -256,3 +263,5 @@ def observation_layout(task_id_obs: bool = True) -> ObservationLayout:
 OBS_DIM: Final = observation_layout(True).dim
 OBS_DIM_NO_TASK_IDS: Final = observation_layout(False).dim
 ACTION_DIM: Final = 8
+# Steps per episode of the benchmark and its datasets (CompoSuite `env_horizon`).
+HORIZON: Final = 500

@@ -41,33 +41,32 @@ class ActionError(UserError):
     """An action of the wrong shape or with non-finite entries."""
 
 
-def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hamilton product of wxyz quaternions."""
-    aw, ax, ay, az = a
-    bw, bx, by, bz = b
-    return np.array(
+def relative_poses(
+    positions: np.ndarray,
+    quats: np.ndarray,
+    eef_pos: np.ndarray,
+    eef_rot: np.ndarray,
+    eef_quat: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """World poses (rows; quaternions wxyz) in the eef frame: positions, and xyzw quaternions.
+
+    The quaternion sign follows robosuite's `mat2quat` (w >= 0; at w == 0 we take x >= 0).
+    """
+    rel_pos = (positions - eef_pos) @ eef_rot  # row-wise R_eefᵀ(p − p_eef)
+    aw, ax, ay, az = eef_quat[0], -eef_quat[1], -eef_quat[2], -eef_quat[3]  # q_eef⁻¹
+    bw, bx, by, bz = quats.T
+    q = np.stack(
         [
             aw * bw - ax * bx - ay * by - az * bz,
             aw * bx + ax * bw + ay * bz - az * by,
             aw * by - ax * bz + ay * bw + az * bx,
             aw * bz + ax * by - ay * bx + az * bw,
-        ]
+        ],
+        axis=1,
     )
-
-
-def _relative(
-    pos: np.ndarray, quat: np.ndarray, eef_pos: np.ndarray, eef_rot: np.ndarray, eef_quat: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    """A world pose (quat wxyz) expressed in the eef frame: position, and quaternion as xyzw.
-
-    The sign convention is robosuite's `mat2quat` (w >= 0); at w == 0, x >= 0.
-    """
-    rel_pos = eef_rot.T @ (pos - eef_pos)
-    conj = eef_quat * np.array([1.0, -1.0, -1.0, -1.0])
-    q = _quat_mul(conj, quat) if quat.any() else conj  # a zero pose is the identity rotation
-    if q[0] < 0 or (q[0] == 0 and q[1] < 0):
-        q = -q
-    return rel_pos, q[[1, 2, 3, 0]]
+    flip = (q[:, 0] < 0) | ((q[:, 0] == 0) & (q[:, 1] < 0))
+    q[flip] *= -1.0
+    return rel_pos, q[:, [1, 2, 3, 0]]
 
 
 def _uniform(rng: np.random.Generator, low: float, high: float) -> float:
@@ -153,7 +152,12 @@ class CompoSuiteEnv(gymnasium.Env[np.ndarray, np.ndarray]):
 
         self._reward_fn = OBJECTIVE_REWARDS[self.task.objective]
         self._layout = observation_layout(task_id_obs)
-        self._task_ids = np.array(self._layout.encode_task(self.task)) if task_id_obs else None
+        # the observation buffer; the task ids never change
+        self._obs = np.zeros(self._layout.dim)
+        if task_id_obs:
+            self._obs[self._layout.task_id_slice] = self._layout.encode_task(self.task)
+        # object, obstacle (a stand-in row when there is none) and goal marker
+        self._pose_bodies = np.array([self._obj_body, self._obstacle_body or 0, self._goal_body])
         self.observation_space = gymnasium.spaces.Box(
             -np.inf, np.inf, shape=(self._layout.dim,), dtype=np.float32
         )
@@ -298,36 +302,35 @@ class CompoSuiteEnv(gymnasium.Env[np.ndarray, np.ndarray]):
         return self._reward_fn(state)
 
     def _observation(self) -> np.ndarray:
-        data = self.data
+        data, fields, out = self.data, self._layout.fields, self._obs
         eef_pos = data.site_xpos[self._grip_site]
-        eef_rot = data.xmat[self._hand_body].reshape(3, 3)
         eef_quat = data.xquat[self._hand_body]
-
-        def pose_block(body: int | None) -> list[np.ndarray]:
-            pos = data.xpos[body] if body is not None else np.zeros(3)
-            quat = data.xquat[body] if body is not None else np.zeros(4)
-            rel_pos, rel_quat = _relative(pos, quat, eef_pos, eef_rot, eef_quat)
-            quat_xyzw = quat[[1, 2, 3, 0]]  # the zero quaternion of "no obstacle" stays zero
-            return [pos, quat_xyzw, rel_pos, rel_quat]
-
-        obj = pose_block(self._obj_body)
-        goal = pose_block(self._goal_body)
+        bodies = self._pose_bodies
+        positions = data.xpos[bodies]
+        quats = data.xquat[bodies]
+        if self._obstacle_body is None:
+            positions[1] = 0.0  # "no obstacle" is the zero pose, related as the identity rotation
+            quats[1] = (1.0, 0.0, 0.0, 0.0)
+        rel_pos, rel_quat = relative_poses(
+            positions, quats, eef_pos, data.xmat[self._hand_body].reshape(3, 3), eef_quat
+        )
+        for row, name in enumerate(("obj", "obstacle", "goal")):
+            out[fields[f"{name}_pos"]] = positions[row]
+            out[fields[f"{name}_quat"]] = quats[row, [1, 2, 3, 0]]
+            out[fields[f"{name}_to_eef_pos"]] = rel_pos[row]
+            out[fields[f"{name}_to_eef_quat"]] = rel_quat[row]
+        if self._obstacle_body is None:
+            out[fields["obstacle_quat"]] = 0.0
+        out[fields["obj_to_goal"]] = positions[2] - positions[0]
         q = data.qpos[self._arm_qpos]
-        parts = [
-            *obj,
-            *pose_block(self._obstacle_body),
-            *goal,
-            goal[0] - obj[0],
-            *([self._task_ids] if self._task_ids is not None else []),
-            np.cos(q),
-            np.sin(q),
-            data.qvel[self._arm_dof],
-            eef_pos,
-            eef_quat[[1, 2, 3, 0]],
-            data.qpos[self._finger_qpos],
-            data.qvel[self._finger_dof],
-        ]
-        return np.concatenate(parts).astype(np.float32)
+        out[fields["robot0_joint_pos_cos"]] = np.cos(q)
+        out[fields["robot0_joint_pos_sin"]] = np.sin(q)
+        out[fields["robot0_joint_vel"]] = data.qvel[self._arm_dof]
+        out[fields["robot0_eef_pos"]] = eef_pos
+        out[fields["robot0_eef_quat"]] = eef_quat[[1, 2, 3, 0]]
+        out[fields["robot0_gripper_qpos"]] = data.qpos[self._finger_qpos]
+        out[fields["robot0_gripper_qvel"]] = data.qvel[self._finger_dof]
+        return out.astype(np.float32)
 
     # --- rendering ------------------------------------------------------------------------------
 

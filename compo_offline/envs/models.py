@@ -8,6 +8,7 @@ robot + objects → task).
 
 from __future__ import annotations
 
+import ctypes
 import tempfile
 from dataclasses import dataclass
 from functools import cache
@@ -31,6 +32,7 @@ BIN2_POS: Final = {
     "Trashcan": (0.1, 0.18, 0.8),
 }
 SHELF_POS: Final = (0.1, 0.33, 0.8)
+ARENA_MEMORY: Final = "16M"  # MuJoCo's per-MjData arena for contacts and constraints
 TRASHCAN_POS: Final = (0.1, 0.18, 0.825)
 
 
@@ -316,6 +318,14 @@ def arena_xml(objective: str) -> str:
 """
 
 
+def _return_freed_memory() -> None:
+    """Hand the compiler's freed heap back to the OS (glibc keeps it otherwise: ~100 MB/env)."""
+    try:
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):  # not glibc
+        pass
+
+
 @cache
 def _xml_dir() -> Path:
     # robosuite's MJCF classes parse files; the generated strings are written once per process.
@@ -377,5 +387,9 @@ def compile_task(task: Task) -> tuple[Any, dict[str, Any]]:
         )
         parts.append(obstacle)
     model = ManipulationTask(mujoco_arena=arena, mujoco_robots=[robot], mujoco_objects=parts)
+    # robosuite's nconmax/njmax of 5000 reserve a 1.3 GB arena per MjData; these scenes need a
+    # few hundred contacts and constraint rows at most
+    model.root.find("size").attrib = {"memory": ARENA_MEMORY}
     mj_model = model.get_model(mode="mujoco")
+    _return_freed_memory()
     return mj_model, {"robot": robot, "gripper": gripper, "object": obj, "goal": goal, "obstacle": obstacle}
