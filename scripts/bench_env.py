@@ -76,7 +76,6 @@ def measure(task: str, steps: int, resets: int) -> dict[str, float]:
 def memory_probe() -> dict[str, float]:
     """Run in a child process: RSS after imports, after one env, after 500 steps."""
     import compo_offline.envs.composuite  # noqa: F401  (imports mujoco, robosuite, numba)
-
     from compo_offline.envs import make
 
     after_imports = rss_mb()

@@ -13,6 +13,7 @@ the start of that substep.
 
 from __future__ import annotations
 
+import itertools
 import math
 from typing import Any, Final, SupportsFloat
 
@@ -21,7 +22,13 @@ import mujoco
 import numpy as np
 
 from compo_offline.envs.control import run_substeps
-from compo_offline.envs.models import OBJECTS, OBSTACLE_POSES, OBSTACLES, compile_task, goal_position
+from compo_offline.envs.models import (
+    OBJECTS,
+    OBSTACLE_POSES,
+    OBSTACLES,
+    compile_task,
+    goal_position,
+)
 from compo_offline.envs.rewards import OBJECTIVE_REWARDS, RewardState, push_lifted
 from compo_offline.errors import UserError
 from compo_offline.tasks import ACTION_DIM, Task, observation_layout
@@ -53,17 +60,10 @@ def relative_poses(
     The quaternion sign follows robosuite's `mat2quat` (w >= 0; at w == 0 we take x >= 0).
     """
     rel_pos = (positions - eef_pos) @ eef_rot  # row-wise R_eefᵀ(p − p_eef)
-    aw, ax, ay, az = eef_quat[0], -eef_quat[1], -eef_quat[2], -eef_quat[3]  # q_eef⁻¹
-    bw, bx, by, bz = quats.T
-    q = np.stack(
-        [
-            aw * bw - ax * bx - ay * by - az * bz,
-            aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw,
-        ],
-        axis=1,
-    )
+    w, x, y, z = eef_quat.tolist()
+    # rows of q_eef⁻¹ ⊗ q as a matrix acting on q = (w, x, y, z)
+    left_conj = np.array([[w, x, y, z], [-x, w, z, -y], [-y, -z, w, x], [-z, y, -x, w]])
+    q = quats @ left_conj.T
     flip = (q[:, 0] < 0) | ((q[:, 0] == 0) & (q[:, 1] < 0))
     q[flip] *= -1.0
     return rel_pos, q[:, [1, 2, 3, 0]]
@@ -143,9 +143,15 @@ class CompoSuiteEnv(gymnasium.Env[np.ndarray, np.ndarray]):
         )
         self._obj_geoms = geom_mask(obj.contact_geoms)
         important = gripper.important_geoms
-        pad_l, pad_r = geom_mask(important["left_fingerpad"]), geom_mask(important["right_fingerpad"])
+        pad_l, pad_r = (
+            geom_mask(important["left_fingerpad"]),
+            geom_mask(important["right_fingerpad"]),
+        )
         if self.task.object == "Plate":
-            finger_l, finger_r = geom_mask(important["left_finger"]), geom_mask(important["right_finger"])
+            finger_l, finger_r = (
+                geom_mask(important["left_finger"]),
+                geom_mask(important["right_finger"]),
+            )
             self._grasp_pairs = [((finger_r, pad_l)), ((finger_l, pad_r))]
         else:
             self._grasp_pairs = [(pad_l, pad_r)]
@@ -158,6 +164,7 @@ class CompoSuiteEnv(gymnasium.Env[np.ndarray, np.ndarray]):
             self._obs[self._layout.task_id_slice] = self._layout.encode_task(self.task)
         # object, obstacle (a stand-in row when there is none) and goal marker
         self._pose_bodies = np.array([self._obj_body, self._obstacle_body or 0, self._goal_body])
+        self._pose_span, self._obj_to_goal, self._proprio = self._observation_spans()
         self.observation_space = gymnasium.spaces.Box(
             -np.inf, np.inf, shape=(self._layout.dim,), dtype=np.float32
         )
@@ -169,6 +176,21 @@ class CompoSuiteEnv(gymnasium.Env[np.ndarray, np.ndarray]):
         self._check_contiguous()
         self._timestep = 0
         self._episode_over = True
+
+    def _observation_spans(self) -> tuple[slice, slice, slice]:
+        """The three pose blocks, obj_to_goal and the proprio block, checked against the layout."""
+        fields = self._layout.fields
+        names = [f"{body}_{part}" for body in ("obj", "obstacle", "goal")
+                 for part in ("pos", "quat", "to_eef_pos", "to_eef_quat")]  # fmt: skip
+        starts = [fields[n].start for n in names]
+        if (
+            starts != sorted(starts)
+            or fields[names[0]].start != 0
+            or any(fields[a].stop != fields[b].start for a, b in itertools.pairwise(names))
+        ):
+            raise RuntimeError("observation layout: the pose blocks are not contiguous")
+        proprio = self._layout.groups["robot0_proprio-state"]
+        return slice(0, fields[names[-1]].stop), fields["obj_to_goal"], proprio
 
     def _check_contiguous(self) -> None:
         """The compiled loop addresses the arm and gripper by start index and length."""
@@ -271,7 +293,9 @@ class CompoSuiteEnv(gymnasium.Env[np.ndarray, np.ndarray]):
 
     # --- observation and reward -----------------------------------------------------------------
 
-    def _contact(self, group_a: np.ndarray, group_b: np.ndarray, g1: np.ndarray, g2: np.ndarray) -> bool:
+    def _contact(
+        self, group_a: np.ndarray, group_b: np.ndarray, g1: np.ndarray, g2: np.ndarray
+    ) -> bool:
         return bool((group_a[g1] & group_b[g2]).any() or (group_a[g2] & group_b[g1]).any())
 
     def _grasping(self) -> bool:
@@ -281,7 +305,8 @@ class CompoSuiteEnv(gymnasium.Env[np.ndarray, np.ndarray]):
         g1, g2 = self.data.contact.geom1[:ncon], self.data.contact.geom2[:ncon]
         obj = self._obj_geoms
         return any(
-            self._contact(obj, a, g1, g2) and self._contact(obj, b, g1, g2) for a, b in self._grasp_pairs
+            self._contact(obj, a, g1, g2) and self._contact(obj, b, g1, g2)
+            for a, b in self._grasp_pairs
         )
 
     def current_reward(self, gripper_action: float = 0.0) -> tuple[float, bool]:
@@ -302,39 +327,40 @@ class CompoSuiteEnv(gymnasium.Env[np.ndarray, np.ndarray]):
         return self._reward_fn(state)
 
     def _observation(self) -> np.ndarray:
-        data, fields, out = self.data, self._layout.fields, self._obs
+        data, out = self.data, self._obs
         eef_pos = data.site_xpos[self._grip_site]
         eef_quat = data.xquat[self._hand_body]
-        bodies = self._pose_bodies
-        positions = data.xpos[bodies]
-        quats = data.xquat[bodies]
+        positions = data.xpos[self._pose_bodies]
+        quats = data.xquat[self._pose_bodies]
         if self._obstacle_body is None:
             positions[1] = 0.0  # "no obstacle" is the zero pose, related as the identity rotation
             quats[1] = (1.0, 0.0, 0.0, 0.0)
         rel_pos, rel_quat = relative_poses(
             positions, quats, eef_pos, data.xmat[self._hand_body].reshape(3, 3), eef_quat
         )
-        for row, name in enumerate(("obj", "obstacle", "goal")):
-            out[fields[f"{name}_pos"]] = positions[row]
-            out[fields[f"{name}_quat"]] = quats[row, [1, 2, 3, 0]]
-            out[fields[f"{name}_to_eef_pos"]] = rel_pos[row]
-            out[fields[f"{name}_to_eef_quat"]] = rel_quat[row]
+        xyzw = quats[:, [1, 2, 3, 0]]
         if self._obstacle_body is None:
-            out[fields["obstacle_quat"]] = 0.0
-        out[fields["obj_to_goal"]] = positions[2] - positions[0]
+            xyzw[1] = 0.0
+        # object-, obstacle- and goal-state blocks: [pos, quat, pos in eef, quat in eef] each
+        out[self._pose_span] = np.concatenate([positions, xyzw, rel_pos, rel_quat], axis=1).ravel()
+        out[self._obj_to_goal] = positions[2] - positions[0]
         q = data.qpos[self._arm_qpos]
-        out[fields["robot0_joint_pos_cos"]] = np.cos(q)
-        out[fields["robot0_joint_pos_sin"]] = np.sin(q)
-        out[fields["robot0_joint_vel"]] = data.qvel[self._arm_dof]
-        out[fields["robot0_eef_pos"]] = eef_pos
-        out[fields["robot0_eef_quat"]] = eef_quat[[1, 2, 3, 0]]
-        out[fields["robot0_gripper_qpos"]] = data.qpos[self._finger_qpos]
-        out[fields["robot0_gripper_qvel"]] = data.qvel[self._finger_dof]
+        out[self._proprio] = np.concatenate(
+            [
+                np.cos(q),
+                np.sin(q),
+                data.qvel[self._arm_dof],
+                eef_pos,
+                eef_quat[[1, 2, 3, 0]],
+                data.qpos[self._finger_qpos],
+                data.qvel[self._finger_dof],
+            ]
+        )
         return out.astype(np.float32)
 
     # --- rendering ------------------------------------------------------------------------------
 
-    def render(self) -> np.ndarray | None:  # type: ignore[override]
+    def render(self) -> np.ndarray | None:
         """An RGB frame from the configured camera (render_mode="rgb_array"), else None."""
         if self.render_mode != "rgb_array":
             return None

@@ -8,6 +8,7 @@ robot + objects → task).
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import tempfile
 from dataclasses import dataclass
@@ -168,9 +169,18 @@ OBSTACLES: Final[dict[str, ElementShape]] = {
 # Fixed obstacle poses (world position, wxyz quaternion): composuite.md §1.3.
 _QUARTER_TURN: Final = (0.7071067811865476, 0.0, 0.0, 0.7071067811865476)
 OBSTACLE_POSES: Final = {
-    "ObjectWall": ((BIN1_POS[0] - BIN1_HALF[0] / 2.2, BIN1_POS[1], BIN1_POS[2] + 0.125), _QUARTER_TURN),
-    "ObjectDoor": ((BIN1_POS[0] - BIN1_HALF[0] / 2.2, BIN1_POS[1], BIN1_POS[2] + 0.125), _QUARTER_TURN),
-    "GoalWall": ((BIN1_POS[0], BIN1_POS[1] + BIN1_HALF[1], BIN1_POS[2] + 0.14), (1.0, 0.0, 0.0, 0.0)),
+    "ObjectWall": (
+        (BIN1_POS[0] - BIN1_HALF[0] / 2.2, BIN1_POS[1], BIN1_POS[2] + 0.125),
+        _QUARTER_TURN,
+    ),
+    "ObjectDoor": (
+        (BIN1_POS[0] - BIN1_HALF[0] / 2.2, BIN1_POS[1], BIN1_POS[2] + 0.125),
+        _QUARTER_TURN,
+    ),
+    "GoalWall": (
+        (BIN1_POS[0], BIN1_POS[1] + BIN1_HALF[1], BIN1_POS[2] + 0.14),
+        (1.0, 0.0, 0.0, 0.0),
+    ),
 }
 
 
@@ -196,7 +206,9 @@ def _geom_xml(geom: Geom, attrs: str) -> str:
 def element_xml(name: str, shape: ElementShape, role: str) -> str:
     """MJCF of one element for robosuite's MujocoXMLObject; role: object, goal or obstacle."""
     if role == "object":
-        geoms = [_geom_xml(g, f'group="0" friction="{g.friction}" {shape.contact}') for g in shape.geoms]
+        geoms = [
+            _geom_xml(g, f'group="0" friction="{g.friction}" {shape.contact}') for g in shape.geoms
+        ]
         geoms += [
             _geom_xml(g, f'group="0" contype="0" conaffinity="0" mass="0.001" {shape.contact}')
             for g in shape.material_geoms
@@ -226,8 +238,10 @@ def element_xml(name: str, shape: ElementShape, role: str) -> str:
 _VISUAL_TWIN = 'contype="0" conaffinity="0" rgba="0.65 0.5 0.35 1"'
 
 
-def _box(name: str, pos: tuple[float, ...], half: tuple[float, ...], twin: str = _VISUAL_TWIN) -> str:
-    """A colliding box plus its group-1 twin (robosuite's arena convention) with `twin` attributes."""
+def _box(
+    name: str, pos: tuple[float, ...], half: tuple[float, ...], twin: str = _VISUAL_TWIN
+) -> str:
+    """A colliding box plus its group-1 twin (robosuite's convention) with `twin` attributes."""
     p, s = _fmt(pos), _fmt(half)
     return (
         f'<geom name="{name}" type="box" pos="{p}" size="{s}" group="0" '
@@ -320,10 +334,8 @@ def arena_xml(objective: str) -> str:
 
 def _return_freed_memory() -> None:
     """Hand the compiler's freed heap back to the OS (glibc keeps it otherwise: ~100 MB/env)."""
-    try:
+    with contextlib.suppress(OSError, AttributeError):  # not glibc: nothing to do
         ctypes.CDLL("libc.so.6").malloc_trim(0)
-    except (OSError, AttributeError):  # not glibc
-        pass
 
 
 @cache
@@ -361,14 +373,18 @@ def compile_task(task: Task) -> tuple[Any, dict[str, Any]]:
     arena = Arena(_xml_file(f"arena_{task.objective}", arena_xml(task.objective)))
     arena.set_origin([0, 0, 0])
     obj = MujocoXMLObject(
-        _xml_file(f"object_{task.object}", element_xml(task.object, OBJECTS[task.object], "object")),
+        _xml_file(
+            f"object_{task.object}", element_xml(task.object, OBJECTS[task.object], "object")
+        ),
         name=task.object,
         joints=[{"type": "free", "damping": "0.0005"}],
         obj_type="all",
         duplicate_collision_geoms=True,
     )
     goal = MujocoXMLObject(
-        _xml_file(f"goal_{task.object}", element_xml(task.object, GOAL_MARKERS[task.object], "goal")),
+        _xml_file(
+            f"goal_{task.object}", element_xml(task.object, GOAL_MARKERS[task.object], "goal")
+        ),
         name=f"Visual{task.object.title()}",
         joints=None,
         obj_type="visual",
@@ -392,4 +408,10 @@ def compile_task(task: Task) -> tuple[Any, dict[str, Any]]:
     model.root.find("size").attrib = {"memory": ARENA_MEMORY}
     mj_model = model.get_model(mode="mujoco")
     _return_freed_memory()
-    return mj_model, {"robot": robot, "gripper": gripper, "object": obj, "goal": goal, "obstacle": obstacle}
+    return mj_model, {
+        "robot": robot,
+        "gripper": gripper,
+        "object": obj,
+        "goal": goal,
+        "obstacle": obstacle,
+    }

@@ -91,8 +91,10 @@ def shelf(state: RewardState) -> tuple[float, bool]:
     """Lift the object into the shelf opening."""
     x, y, z = (float(v) for v in state.obj_pos)
     in_x = _SHELF_X[0] < x < _SHELF_X[1]
-    if in_x and SHELF_POS[1] - _SHELF_HEIGHT < y < SHELF_POS[1] and (
-        _SHELF_Z_BOTTOM < z < _SHELF_Z_BOTTOM + _SHELF_HEIGHT
+    if (
+        in_x
+        and SHELF_POS[1] - _SHELF_HEIGHT < y < SHELF_POS[1]
+        and (_SHELF_Z_BOTTOM < z < _SHELF_Z_BOTTOM + _SHELF_HEIGHT)
     ):
         return 1.0, True
     r_grasp = 0.3 if state.grasp else 0.0

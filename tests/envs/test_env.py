@@ -57,7 +57,9 @@ def test_reset_proprio_matches_the_original(build_env: Build, golden: dict, task
 
 
 @pytest.mark.parametrize("obstacle", ["None", "GoalWall", "ObjectDoor", "ObjectWall"])
-def test_reset_obstacle_state_matches_the_original(build_env: Build, golden: dict, obstacle: str) -> None:
+def test_reset_obstacle_state_matches_the_original(
+    build_env: Build, golden: dict, obstacle: str
+) -> None:
     task = "IIWA_Box_None_PickPlace" if obstacle == "None" else f"IIWA_Box_{obstacle}_Push"
     state = reset_obs(build_env(task))[LAYOUT.groups["obstacle-state"]]
     np.testing.assert_allclose(state, golden["obstacle_state_at_reset_IIWA"][obstacle], atol=1e-3)
@@ -104,8 +106,14 @@ def test_observation_slices_agree_with_the_simulator(build_env: Build, task: str
         obs, *_ = env.step(rng.uniform(-1, 1, 8))
     obs = obs.astype(np.float64)
     data, model = env.data, env.model
-    np.testing.assert_allclose(obs[F["obj_pos"]], data.xpos[model.body(env.task.object + "_main").id], atol=1e-6)
-    np.testing.assert_allclose(obs[F["robot0_eef_pos"]], data.site_xpos[model.site("gripper0_right_grip_site").id], atol=1e-6)
+    np.testing.assert_allclose(
+        obs[F["obj_pos"]], data.xpos[model.body(env.task.object + "_main").id], atol=1e-6
+    )
+    np.testing.assert_allclose(
+        obs[F["robot0_eef_pos"]],
+        data.site_xpos[model.site("gripper0_right_grip_site").id],
+        atol=1e-6,
+    )
     np.testing.assert_allclose(obs[F["robot0_joint_pos_cos"]], np.cos(data.qpos[:7]), atol=1e-6)
     eef_pos, eef_rot = obs[F["robot0_eef_pos"]], _rot(obs[F["robot0_eef_quat"]])
     for prefix in ("obj", "goal"):
@@ -114,7 +122,9 @@ def test_observation_slices_agree_with_the_simulator(build_env: Build, task: str
         rel = eef_rot @ _rot(obs[F[f"{prefix}_to_eef_quat"]])
         np.testing.assert_allclose(rel, _rot(obs[F[f"{prefix}_quat"]]), atol=1e-5)
         assert obs[F[f"{prefix}_to_eef_quat"]][3] >= 0  # robosuite's mat2quat sign: w >= 0
-    np.testing.assert_allclose(obs[F["obj_to_goal"]], obs[F["goal_pos"]] - obs[F["obj_pos"]], atol=1e-6)
+    np.testing.assert_allclose(
+        obs[F["obj_to_goal"]], obs[F["goal_pos"]] - obs[F["obj_pos"]], atol=1e-6
+    )
 
 
 def test_no_obstacle_is_the_zero_pose(build_env: Build) -> None:
@@ -131,7 +141,9 @@ def test_observation_without_task_ids_is_77_dims() -> None:
     assert obs.shape == (77,) and obs.dtype == np.float32
     layout = observation_layout(False)
     with_ids = make("Jaco_Box_None_Push").reset(seed=0)[0]
-    np.testing.assert_array_equal(obs[layout.groups["robot0_proprio-state"]], with_ids[LAYOUT.groups["robot0_proprio-state"]])
+    np.testing.assert_array_equal(
+        obs[layout.groups["robot0_proprio-state"]], with_ids[LAYOUT.groups["robot0_proprio-state"]]
+    )
     np.testing.assert_array_equal(obs[:45], with_ids[:45])
 
 
@@ -149,7 +161,9 @@ def test_gripper_closes_at_the_original_rate(build_env: Build) -> None:
     assert env.data.ctrl[r_finger] == pytest.approx(0.0046665 + 0.0161665 * 0.25, abs=1e-9)
     for _ in range(3):
         env.step(close)
-    assert env.data.ctrl[r_finger] == pytest.approx(0.020833, abs=1e-9)  # fully closed after 4 (+0 → +1)
+    assert env.data.ctrl[r_finger] == pytest.approx(
+        0.020833, abs=1e-9
+    )  # fully closed after 4 (+0 → +1)
     hold = np.zeros(8)
     env.step(hold)
     assert env.data.ctrl[r_finger] == pytest.approx(0.020833, abs=1e-9)  # 0 holds
@@ -271,12 +285,14 @@ def test_trashcan_success_needs_the_gripper_outside_the_can() -> None:
 
 
 @pytest.mark.parametrize("task", COVERING_TASKS)
-def test_rollout_rewards_are_in_unit_range_and_success_means_one(build_env: Build, task: str) -> None:
+def test_rollout_rewards_are_in_unit_range_and_success_means_one(
+    build_env: Build, task: str
+) -> None:
     env = build_env(task)
     env.reset(seed=11)
     rng = np.random.default_rng(11)
     for _ in range(40):
-        obs, reward, terminated, truncated, info = env.step(rng.uniform(-1, 1, 8))
+        obs, reward, terminated, _, info = env.step(rng.uniform(-1, 1, 8))
         assert 0.0 <= reward <= 1.0
         assert info["success"] == (reward == 1.0)
         assert obs.dtype == np.float32 and obs.shape == (93,) and np.isfinite(obs).all()
@@ -313,7 +329,9 @@ def test_same_seed_same_trajectory_and_truncation_at_the_horizon() -> None:
         ("IIWA_Plate_ObjectWall_PickPlace", 0.06, (0.1, 0.2)),  # bounds cross: [0.14, 0.16]
     ],
 )
-def test_placements_stay_in_the_specified_ranges(task: str, hr: float, x_world: tuple[float, float]) -> None:
+def test_placements_stay_in_the_specified_ranges(
+    task: str, hr: float, x_world: tuple[float, float]
+) -> None:
     env = make(task)
     positions = np.array([reset_obs(env, seed)[F["obj_pos"]] for seed in range(150)])
     lo, hi = sorted((x_world[0] + hr, x_world[1] - hr))

@@ -12,7 +12,9 @@ from compo_offline.envs.rewards import RewardState, pick_place, push, push_lifte
 DOWN = np.array([0.0, 0.0, -1.0])  # gripper pointing down
 
 
-def state(obj, grip, grasp=False, goal=(0.1, 0.13, 0.83), hand_z=DOWN, gripper_action=0.0) -> RewardState:
+def state(
+    obj, grip, grasp=False, goal=(0.1, 0.13, 0.83), hand_z=DOWN, gripper_action=0.0
+) -> RewardState:
     return RewardState(np.array(obj, float), np.array(grip, float), grasp, np.array(goal, float),
                        np.asarray(hand_z, float), gripper_action)  # fmt: skip
 
@@ -43,7 +45,10 @@ def test_push_terms_and_termination() -> None:
     obj, grip = (0.1, 0.0, 0.85), (0.1, 0.0, 0.86)
     r_approach = 0.3 + 0.4 * (1 - tanh(5 * sqrt(0.13**2 + 0.02**2)))
     assert push(state(obj, grip, grasp=True, goal=goal)) == (pytest.approx(r_approach), False)
-    assert push(state(obj, grip, grasp=False, goal=goal)) == (pytest.approx(reach(obj, grip)), False)
+    assert push(state(obj, grip, grasp=False, goal=goal)) == (
+        pytest.approx(reach(obj, grip)),
+        False,
+    )
     assert push(state((0.12, 0.13, 0.85), grip, goal=goal)) == (1.0, True)
     assert push(state((0.1, 0.13, 0.91), grip, goal=goal))[1] is False  # too high
     assert push_lifted(0.901) and not push_lifted(0.9)
@@ -64,7 +69,10 @@ def test_shelf_terms() -> None:
 def test_trashcan_terms() -> None:
     obj, grip = (0.1, 0.18, 1.0), (0.3, 0.3, 1.2)
     assert trashcan(state(obj, grip, gripper_action=-0.5)) == (0.95, False)  # above, opening
-    assert trashcan(state(obj, grip, gripper_action=0.5)) == (pytest.approx(reach(obj, grip)), False)
+    assert trashcan(state(obj, grip, gripper_action=0.5)) == (
+        pytest.approx(reach(obj, grip)),
+        False,
+    )
     obj = (0.1, 0.0, 1.09)  # grasped beside the can, high enough for the hover term
     r_lift = 0.3 + 0.2 * (1 - tanh(5 * abs(1.11 - 1.09)))
     assert r_lift > 0.45
