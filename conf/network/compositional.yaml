@@ -4,6 +4,7 @@
 # previous module's output (-1: no own-input layers).
 name: compositional
 activation: relu
+init: rlkit           # hidden U(±1/√out_features), bias 0.1, last layer U(±3e-3); or torch
 modules:
   obstacle: {hidden: [32], interface_depth: -1}
   object: {hidden: [32, 32], interface_depth: 1}
