@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Sequence
 
 import torch
@@ -26,7 +27,7 @@ class MLP(nn.Module):
         super().__init__()
         sizes = [in_dim + action_dim, *hidden_sizes]
         layers: list[nn.Module] = []
-        for a, b in zip(sizes[:-1], sizes[1:], strict=True):
+        for a, b in itertools.pairwise(sizes):
             layers += [nn.Linear(a, b), ACTIVATIONS[activation]()]
         layers += [nn.Linear(sizes[-1], out_dim), ACTIVATIONS[output_activation]()]
         self.net = nn.Sequential(*layers)
