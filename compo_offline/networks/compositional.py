@@ -15,6 +15,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from typing import cast
 
 import torch
 from torch import nn
@@ -155,7 +156,8 @@ class CompositionalNetwork(nn.Module):
     def reset_parameters(self, init: str) -> None:
         """rlkit: hidden weights U(±1/√out_features) (the paper code's fan), biases 0.1, last layer
         U(±3e-3); torch: PyTorch's Linear default for every layer."""
-        layers = [layer for stack in self.stacks.values() for layer in [*stack.pre, *stack.post]]
+        stacks = [self.stack(axis) for axis in COMPOSITIONAL_CHAIN]
+        layers = [layer for stack in stacks for layer in [*stack.pre, *stack.post]]
         for i, layer in enumerate(layers):
             weight, bias = layer.weight, layer.bias
             fan_in, fan_out = weight.shape[1], weight.shape[2]
@@ -172,6 +174,10 @@ class CompositionalNetwork(nn.Module):
                     weight.uniform_(-bound, bound)
                     bias.fill_(0.1)
 
+    def stack(self, axis: str) -> ModuleStack:
+        """The four modules of `axis`."""
+        return cast(ModuleStack, self.stacks[axis])
+
     def forward(self, obs: torch.Tensor, action: torch.Tensor | None = None) -> torch.Tensor:
         """(B, 93) observations [and (B, action_dim) actions] → (B, out_dim)."""
         prev: torch.Tensor | None = None
@@ -182,7 +188,7 @@ class CompositionalNetwork(nn.Module):
                 assert action is not None, "this network needs an action"
                 own = torch.cat([own, action], dim=-1)
             output_act = self.output_act if axis == "robot" else None
-            prev = self._route(self.stacks[axis], routing, own, prev, output_act)
+            prev = self._route(self.stack(axis), routing, own, prev, output_act)
         assert prev is not None
         return prev
 
