@@ -1,0 +1,27 @@
+"""Offline algorithms by `algo.kind`; CP-BC / CP-IQL are these with `network=compositional`."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+
+from compo_offline.algos.base import Batch
+from compo_offline.algos.bc import BC
+from compo_offline.algos.iql import IQL
+
+ALGORITHMS: dict[str, type[BC] | type[IQL]] = {"bc": BC, "iql": IQL}
+
+
+def build_algorithm(cfg: Any, obs_dim: int, action_dim: int, device: torch.device) -> BC | IQL:
+    """The algorithm of `cfg.algo` over the network of `cfg.network`."""
+    return ALGORITHMS[cfg.algo.kind](cfg.algo, cfg.network, obs_dim, action_dim, device)
+
+
+def algo_label(cfg: Any) -> str:
+    """The run-directory name of the algorithm with its network: bc, iql, cp_bc or cp_iql."""
+    prefix = "cp_" if cfg.network.name == "compositional" else ""
+    return prefix + cfg.algo.kind
+
+
+__all__ = ["ALGORITHMS", "BC", "IQL", "Batch", "algo_label", "build_algorithm"]
