@@ -11,6 +11,7 @@ from typing import TYPE_CHECKING, Any
 
 import gymnasium
 
+from compo_offline.envs.vector import InvalidCallError, VectorEnv, WorkerError
 from compo_offline.tasks import Task, all_tasks
 
 if TYPE_CHECKING:
@@ -43,6 +44,8 @@ def make(
         task, seed=seed, task_id_obs=task_id_obs, horizon=horizon, render_mode=render_mode, **kwargs
     )
 
+
+__all__ = ["ENV_NAMESPACE", "InvalidCallError", "VectorEnv", "WorkerError", "env_id", "make"]
 
 for _task in all_tasks():
     if env_id(_task) not in gymnasium.registry:
