@@ -10,12 +10,14 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
+import hashlib
+import os
 import tempfile
 from dataclasses import dataclass
-from functools import cache
 from pathlib import Path
 from typing import Any, Final
 
+from compo_offline.io import atomic_write_text
 from compo_offline.tasks import Task
 
 _TABLE_FRICTION: Final = "1 0.005 0.0001"
@@ -338,16 +340,17 @@ def _return_freed_memory() -> None:
         ctypes.CDLL("libc.so.6").malloc_trim(0)
 
 
-@cache
-def _xml_dir() -> Path:
-    # robosuite's MJCF classes parse files; the generated strings are written once per process.
-    return Path(tempfile.mkdtemp(prefix="compo-offline-mjcf-"))
-
-
 def _xml_file(name: str, text: str) -> str:
-    path = _xml_dir() / f"{name}.xml"
+    """A file holding `text` for robosuite's MJCF parser, which reads files only.
+
+    Files are named by content in one folder per user, so processes share them and nothing
+    accumulates; each is written atomically.
+    """
+    digest = hashlib.sha256(text.encode()).hexdigest()[:16]
+    folder = Path(tempfile.gettempdir()) / f"compo-offline-mjcf-{os.getuid()}"
+    path = folder / f"{name}-{digest}.xml"
     if not path.exists():
-        path.write_text(text)
+        atomic_write_text(path, text)
     return str(path)
 
 
