@@ -164,18 +164,127 @@ def _config_command(name: str, summary: str) -> None:
 _config_command(
     "collect", "Collect an offline dataset with behaviour agents (not implemented yet)."
 )
-_config_command("train", "Train an offline agent: bc, iql, cp_bc, cp_iql (not implemented yet).")
+
+
+@app.command()
+@_user_errors
+def train(
+    overrides: Overrides = None,
+    dataset: DatasetOpt = None,
+    sampling: SamplingOpt = None,
+    element: ElementOpt = None,
+    seed: SeedOpt = None,
+    algo: AlgoOpt = None,
+    resume: Annotated[
+        bool, typer.Option("--resume", help="Continue the run's last checkpoint up to train.steps.")
+    ] = False,
+    multirun: Multirun = False,
+) -> None:
+    """Train an offline agent (bc, iql, cp_bc, cp_iql) on the train tasks of a split."""
+    from compo_offline.config import compose
+    from compo_offline.train import run_train
+
+    _no_multirun(multirun)
+    args = merge_shorthands(
+        overrides, dataset=dataset, sampling=sampling, element=element, seed=seed, algo=algo
+    )
+    result = run_train(compose("train", args), resume=resume)
+    losses = ", ".join(f"{k} {v:.4g}" for k, v in result.final_losses.items())
+    typer.echo(
+        f"trained {result.steps} updates ({losses or 'already complete'}) in {result.run_dir}"
+    )
+
+
 _config_command(
     "eval", "Evaluate a trained agent online on train and zero-shot tasks (not implemented yet)."
 )
 _config_command("report", "Write paper-style result tables and plots (not implemented yet).")
 
 
-@app.command(context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
+data_app = typer.Typer(
+    name="data",
+    help="Inspect, verify and export datasets: info, verify, export.",
+    no_args_is_help=True,
+)
+app.add_typer(data_app)
+
+DataPath = Annotated[
+    str,
+    typer.Argument(
+        help="A dataset root, one dataset's folder or a data.hdf5 file.", show_default=False
+    ),
+]
+
+
+@data_app.command("info")
 @_user_errors
-def data(ctx: typer.Context) -> None:
-    """Inspect, verify and export datasets: info, verify, export (not implemented yet)."""
-    _not_implemented("data")
+def data_info(
+    path: DataPath,
+    tasks: Annotated[bool, typer.Option("--tasks", help="Also print one line per task.")] = False,
+) -> None:
+    """Tasks, rows, episodes, success rate and returns of each dataset at PATH."""
+    from compo_offline.data.info import format_info, run_data_info
+
+    for line in format_info(run_data_info(path), per_task=tasks):
+        typer.echo(line)
+
+
+@data_app.command("verify")
+@_user_errors
+def data_verify(
+    path: DataPath,
+    expect_rows: Annotated[
+        int | None,
+        typer.Option("--expect-rows", help="Warn about files with another row count."),
+    ] = None,
+    strict: Annotated[bool, typer.Option("--strict", help="Treat warnings as errors.")] = False,
+) -> None:
+    """Check every data file at PATH: one line per problem, exit 1 on any error."""
+    from compo_offline.data.verify import verify_path
+
+    result = verify_path(path, expect_rows=expect_rows, strict=strict)
+    for problem in result.problems:
+        typer.echo(problem.line())
+    typer.echo(result.summary())
+    if result.errors:
+        raise typer.Exit(1)
+
+
+def parse_task_selection(args: list[str] | None) -> list[str] | None:
+    """The task names of a `tasks=[A,B]` argument (also `tasks=A,B`); None when not given."""
+    tasks = None
+    for arg in args or []:
+        key, sep, value = arg.partition("=")
+        if key != "tasks" or not sep:
+            raise UserError(
+                f"unknown argument {arg!r}; valid: tasks=[Robot_Object_Obstacle_Objective,...]"
+            )
+        inner = value.strip().removeprefix("[").removesuffix("]")
+        tasks = [name.strip().strip("'\"") for name in inner.split(",") if name.strip()]
+    return tasks
+
+
+@data_app.command("export")
+@_user_errors
+def data_export(
+    root: DataPath,
+    dataset: Annotated[
+        str, typer.Option("--dataset", help="expert, medium, warmstart, random, medium-replay.")
+    ],
+    fmt: Annotated[str, typer.Option("--format", help="minari or npz.")],
+    out: Annotated[str, typer.Option("--out", help="The .npz file, or the Minari datasets root.")],
+    selection: Annotated[
+        list[str] | None,
+        typer.Argument(
+            help="tasks=[A,B]: the tasks to export (default: all found).", show_default=False
+        ),
+    ] = None,
+) -> None:
+    """Export tasks of a dataset as a Minari dataset or a D4RL-style .npz with next_observations."""
+    from compo_offline.data.export import run_data_export
+
+    written = run_data_export(root, dataset, parse_task_selection(selection), fmt, out)
+    typer.echo(str(written))
 
 
 @app.command()

@@ -18,7 +18,7 @@ from omegaconf.errors import ConfigKeyError, OmegaConfBaseException, ValidationE
 
 from compo_offline.errors import UserError
 from compo_offline.resources import conf_dir
-from compo_offline.tasks import COMPOSITIONAL_CHAIN, UnknownNameError, check_element
+from compo_offline.tasks import COMPOSITIONAL_CHAIN, HORIZON, UnknownNameError, check_element
 
 COMMANDS: Final = ("split", "collect", "train", "eval", "report", "demo")
 
@@ -94,6 +94,7 @@ class ModuleConfig:
 class CompositionalNetworkConfig:
     name: str = "compositional"
     activation: str = "relu"
+    init: str = "rlkit"  # rlkit (the offline paper code) or torch (PyTorch's Linear default)
     modules: dict[str, ModuleConfig] = field(
         default_factory=dict
     )  # obstacle, object, objective, robot
@@ -135,7 +136,7 @@ class SACConfig:
 
 @dataclass
 class EnvConfig:
-    horizon: int = 500
+    horizon: int = HORIZON
     controller: str = "joint"
     reward_shaping: bool = True
     task_id_obs: bool = True
@@ -166,6 +167,25 @@ class SplitConfig(SharedConfig):
 
 
 @dataclass
+class TrainOptions:
+    steps: int = 50_000  # total gradient updates (the yaml defaults it to algo.steps)
+    batch_per_task: int = 256  # batch = #train tasks × this
+    balanced: bool = False  # equal rows per task in every batch instead of uniform over rows
+    log_every: int = 1000  # updates between metrics.csv rows
+    checkpoint_every: int = 10_000  # updates between checkpoints
+    obs_dtype: str = "float32"  # float16 halves the observations' memory
+    cache_dir: str | None = None  # memory-mapped .npy cache for data larger than RAM
+    bf16: bool = False  # bfloat16 autocast
+    compile: bool = False  # torch.compile the networks
+    threads: int | None = None  # torch threads (None: torch's default)
+
+
+@dataclass
+class TrainConfig(SharedConfig):
+    train: TrainOptions = field(default_factory=TrainOptions)
+
+
+@dataclass
 class DemoOptions:
     out: str = "runs/demo"  # everything the demo writes goes below this folder
 
@@ -178,7 +198,7 @@ class DemoConfig(SharedConfig):
 SCHEMAS: Final[dict[str, type[SharedConfig]]] = {
     "split": SplitConfig,
     "collect": SharedConfig,
-    "train": SharedConfig,
+    "train": TrainConfig,
     "eval": SharedConfig,
     "report": SharedConfig,
     "demo": DemoConfig,

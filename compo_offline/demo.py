@@ -34,23 +34,23 @@ def _demo_split(cfg: Any, out: Path) -> str:
     return f"wrote and checked {len(paths)} split lists (seed {seed}) in {out / 'splits'}"
 
 
-# Pipeline order; None marks a stage that is not implemented yet.
-STAGES: dict[str, Callable[[Any, Path], str] | None] = {
+# Pipeline order: the function that runs a stage, or why the demo skips it.
+STAGES: dict[str, Callable[[Any, Path], str] | str] = {
     "split": _demo_split,
-    "collect": None,
-    "train": None,
-    "eval": None,
-    "report": None,
+    "collect": "not implemented yet",
+    "train": "needs the dataset that collect writes (collect is not implemented yet)",
+    "eval": "not implemented yet",
+    "report": "not implemented yet",
 }
 
 
 def run_demo(cfg: Any) -> list[StageResult]:
-    """Run every implemented stage on tiny sizes below `cfg.demo.out`; report the skipped ones."""
+    """Run every stage that can run on tiny sizes below `cfg.demo.out`; report the skipped ones."""
     out = Path(cfg.demo.out)
     results = []
     for stage, run in STAGES.items():
-        if run is None:
-            results.append(StageResult(stage, False, "not implemented yet"))
+        if isinstance(run, str):
+            results.append(StageResult(stage, False, run))
         else:
             results.append(StageResult(stage, True, run(cfg, out)))
     return results

@@ -1,6 +1,18 @@
-# compo train
+# compo train: one offline agent on the train tasks of a split.
 defaults:
   - shared
   - _self_
   - experiment: null
   - debug: null
+
+train:
+  steps: ${algo.steps}       # total updates; --resume continues up to it
+  batch_per_task: 256        # batch = #train tasks (expert tasks included) × this
+  balanced: false            # true: the same number of rows from every task in each batch
+  log_every: 1000            # updates between metrics.csv rows
+  checkpoint_every: 10000    # updates between checkpoints (also at the end and on Ctrl-C)
+  obs_dtype: float32         # float16 halves the observations' memory
+  cache_dir: null            # memory-mapped .npy cache, for data larger than RAM
+  bf16: false                # bfloat16 autocast
+  compile: false             # torch.compile the networks
+  threads: null              # torch threads (null: torch's default)

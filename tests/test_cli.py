@@ -108,7 +108,7 @@ def test_check_fails_on_a_bad_file_and_names_it(runner: CliRunner, tmp_path: Pat
     assert "1 of 2 split files failed the checks" in result.output
 
 
-@pytest.mark.parametrize("command", ["collect", "train", "eval", "report", "data"])
+@pytest.mark.parametrize("command", ["collect", "eval", "report"])
 def test_unbuilt_commands_say_so_and_fail(runner: CliRunner, command: str) -> None:
     result = runner.invoke(app, [command])
     assert result.exit_code == 1
@@ -136,21 +136,26 @@ def test_demo_runs_the_split_stage_and_reports_the_skipped_ones(tmp_path: Path) 
         ("split", True), ("collect", False), ("train", False), ("eval", False), ("report", False),
     ]  # fmt: skip
     assert len(list((tmp_path / "demo" / "splits").glob("*/*.json"))) == 34
-    assert all(r.detail == "not implemented yet" for r in results if not r.ran)
+    assert all("not implemented yet" in r.detail for r in results if not r.ran)
 
 
 _IMPORT_PROBE = """
 import sys
 from compo_offline.cli import app
 app({args!r}, standalone_mode=False)
-heavy = sorted(m for m in ("torch", "mujoco", "robosuite") if m in sys.modules)
+heavy = sorted(m for m in ("torch", "mujoco", "robosuite", "h5py", "minari") if m in sys.modules)
 print("HEAVY=" + ",".join(heavy))
 """
 
 
 @pytest.mark.parametrize(
     "args",
-    [["--help"], ["split", "sampling=uniform", "seed=0", "out=OUT"], ["split", "--check", "FILE"]],
+    [
+        ["--help"],
+        ["data", "--help"],
+        ["split", "sampling=uniform", "seed=0", "out=OUT"],
+        ["split", "--check", "FILE"],
+    ],
 )
 def test_help_and_split_do_not_import_torch_or_mujoco(args: list[str], tmp_path: Path) -> None:
     args = [a.replace("OUT", str(tmp_path)) for a in args]

@@ -1,4 +1,4 @@
-"""What every offline algorithm shares: the batch it learns from and Adam built from a config."""
+"""What every offline algorithm shares: the tensor batch it learns from, Adam from a config."""
 
 from __future__ import annotations
 
@@ -10,8 +10,8 @@ import torch
 
 
 @dataclass
-class Batch:
-    """A minibatch of transitions as tensors on the training device."""
+class TensorBatch:
+    """A minibatch of transitions as float tensors on the training device."""
 
     observations: torch.Tensor  # (B, obs_dim)
     actions: torch.Tensor  # (B, action_dim)

@@ -10,11 +10,11 @@ from typing import Any
 
 import torch
 
-from compo_offline.algos.base import Batch, adam
+from compo_offline.algos.base import TensorBatch, adam
 from compo_offline.networks import build_network
 
 
-def bc_loss(policy: torch.nn.Module, batch: Batch) -> torch.Tensor:
+def bc_loss(policy: torch.nn.Module, batch: TensorBatch) -> torch.Tensor:
     """MSE between the tanh-squashed policy output and the dataset actions."""
     return ((torch.tanh(policy(batch.observations)) - batch.actions) ** 2).mean()
 
@@ -30,7 +30,12 @@ class BC:
         self.policy = build_network(network_cfg, action_dim, obs_dim=obs_dim).to(device)
         self.optimizer = adam(self.policy.parameters(), cfg.learning_rate, cfg)
 
-    def update(self, batch: Batch) -> dict[str, float]:
+    @property
+    def actor(self) -> torch.nn.Module:
+        """The network `act` uses (saved in policy.pt)."""
+        return self.policy
+
+    def update(self, batch: TensorBatch) -> dict[str, float]:
         """One gradient step; returns the loss."""
         loss = bc_loss(self.policy, batch)
         self.optimizer.zero_grad(set_to_none=True)

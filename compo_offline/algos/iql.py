@@ -15,7 +15,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from compo_offline.algos.base import Batch, adam
+from compo_offline.algos.base import TensorBatch, adam
 from compo_offline.networks import build_network
 
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
@@ -78,12 +78,17 @@ class IQL:
         critic_params = [*self.critics.parameters(), *self.value.parameters()]
         self.critic_optimizer = adam(critic_params, cfg.critic_learning_rate, cfg)
 
-    def _target_q(self, batch: Batch) -> torch.Tensor:
+    @property
+    def actor(self) -> nn.Module:
+        """The network `act` uses (saved in policy.pt)."""
+        return self.policy
+
+    def _target_q(self, batch: TensorBatch) -> torch.Tensor:
         with torch.no_grad():
             qs = [q(batch.observations, batch.actions) for q in self.target_critics]
             return torch.stack(qs).min(dim=0).values
 
-    def update(self, batch: Batch) -> dict[str, float]:
+    def update(self, batch: TensorBatch) -> dict[str, float]:
         """Critic and value step, actor step, then the soft target update."""
         cfg = self.cfg
         target_q = self._target_q(batch)

@@ -7,12 +7,12 @@ from typing import Any
 
 import torch
 
-from compo_offline.algos import Batch, build_algorithm
+from compo_offline.algos import TensorBatch, build_algorithm
 from compo_offline.config import compose
 from compo_offline.tasks import ACTION_DIM, OBS_DIM, all_tasks, observation_layout
 
 
-def synthetic_batch(n: int, seed: int) -> Batch:
+def synthetic_batch(n: int, seed: int) -> TensorBatch:
     """Random CompoSuite-shaped transitions with valid one-hot task ids."""
     generator = torch.Generator().manual_seed(seed)
     layout = observation_layout(True)
@@ -29,7 +29,7 @@ def synthetic_batch(n: int, seed: int) -> Batch:
     next_obs[:, : layout.task_id_slice.start] += 0.01 * torch.randn(
         n, layout.task_id_slice.start, generator=generator
     )
-    return Batch(
+    return TensorBatch(
         observations=obs,
         actions=torch.rand(n, ACTION_DIM, generator=generator) * 2 - 1,
         rewards=torch.rand(n, 1, generator=generator),

@@ -1,0 +1,354 @@
+"""`compo train`: offline training of BC, IQL, CP-BC and CP-IQL from the dataset store.
+
+`run_train(cfg)` reads the split, loads the train tasks (the compositional mix reads the
+split's expert tasks from the expert dataset), trains for `train.steps` updates on batches of
+#tasks × `train.batch_per_task` transitions and writes everything to the run directory, a pure
+function of the config:
+
+    <paths.runs>/<dataset>/<sampling>[-<element>]/<algo>/seed_<n>[-split_<k>]/
+        config.yaml  split.json  meta.json  metrics.csv  checkpoint.pt  policy.pt
+
+Checkpoints hold the networks, optimisers, target networks, the sampler's and torch's RNG states
+and the step, so `resume=True` continues bit for bit (on CPU). Ctrl-C saves a checkpoint.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import platform
+import subprocess
+import time
+from contextlib import nullcontext
+from dataclasses import dataclass
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+from compo_offline.algos import TensorBatch, algo_label, build_algorithm
+from compo_offline.config import to_yaml
+from compo_offline.errors import UserError
+from compo_offline.io import atomic_write_text
+from compo_offline.resources import splits_dir
+from compo_offline.splits import Split, canonical_family, find_split_file, load_task_list
+from compo_offline.tasks import ACTION_DIM, OBS_DIM
+
+CHECKPOINT = "checkpoint.pt"
+POLICY = "policy.pt"
+METRICS = "metrics.csv"
+
+
+class TrainingError(UserError):
+    """A run that cannot start or continue: existing run, changed config, diverged losses."""
+
+
+@dataclass(frozen=True)
+class TrainResult:
+    """Where a run went and how far it got."""
+
+    run_dir: Path
+    steps: int
+    final_losses: dict[str, float]
+
+
+# --- run directory and split ----------------------------------------------------------------
+
+
+def sampling_label(cfg: Any) -> str:
+    """`uniform`, `restricted-IIWA`, ... or `custom-<file stem>` for `split=PATH`."""
+    if cfg.split is not None:
+        return f"custom-{Path(cfg.split).stem}"
+    family = canonical_family(cfg.sampling.name)
+    return f"{family}-{cfg.element}" if cfg.element is not None else family
+
+
+def run_dir(cfg: Any) -> Path:
+    """The run directory of a training config."""
+    seed = f"seed_{cfg.seed}"
+    if cfg.split is None and cfg.split_seed != cfg.seed:
+        seed += f"-split_{cfg.split_seed}"
+    return Path(cfg.paths.runs) / cfg.dataset.name / sampling_label(cfg) / algo_label(cfg) / seed
+
+
+def resolve_split(cfg: Any) -> Split:
+    """The task lists of the run: `split=PATH`, else the committed list of sampling × split_seed."""
+    if cfg.split is not None:
+        return load_task_list(cfg.split)
+    family = canonical_family(cfg.sampling.name)
+    return load_task_list(find_split_file(splits_dir(), family, cfg.split_seed, cfg.element))
+
+
+def resolve_device(name: str) -> torch.device:
+    """`auto` is CUDA when available, else CPU."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)
+
+
+# --- the run's files ---------------------------------------------------------------------------
+
+
+def _versions() -> dict[str, str]:
+    versions = {"python": platform.python_version()}
+    for package in ("compo-offline", "torch", "numpy", "h5py", "robosuite", "mujoco"):
+        try:
+            versions[package] = metadata.version(package)
+        except metadata.PackageNotFoundError:
+            versions[package] = "not installed"
+    return versions
+
+
+def _git_commit() -> str | None:
+    try:
+        out = subprocess.run(
+            ["git", "rev-parse", "HEAD"],
+            cwd=Path(__file__).parent,
+            capture_output=True,
+            text=True,
+            check=True,
+        )
+    except (OSError, subprocess.CalledProcessError):
+        return None
+    return out.stdout.strip()
+
+
+def _comparable(cfg: Any) -> dict[str, Any]:
+    """The config as plain data, without the keys a resume may change."""
+    plain = OmegaConf.to_container(cfg, resolve=True) if isinstance(cfg, DictConfig) else dict(cfg)
+    assert isinstance(plain, dict)
+    plain.get("train", {}).pop("steps", None)
+    return {str(k): v for k, v in plain.items()}
+
+
+def _differences(old: Any, new: Any, prefix: str = "") -> list[str]:
+    if isinstance(old, dict) and isinstance(new, dict):
+        keys = sorted(set(old) | set(new))
+        return [d for k in keys for d in _differences(old.get(k), new.get(k), f"{prefix}{k}.")]
+    return [] if old == new else [prefix.rstrip(".")]
+
+
+def _prepare_run_dir(cfg: Any, directory: Path, split: Split, resume: bool) -> None:
+    """Refuse to overwrite a finished run or to resume with another config; write the run files."""
+    saved = directory / "config.yaml"
+    if saved.exists():
+        if not resume:
+            state = "finished" if (directory / POLICY).exists() else "unfinished"
+            raise TrainingError(
+                f"{directory} holds a {state} run; pass --resume to continue it up to "
+                "train.steps, or choose another seed or paths.runs"
+            )
+        changed = _differences(_comparable(OmegaConf.load(saved)), _comparable(cfg))
+        if changed:
+            raise TrainingError(
+                f"cannot resume {directory}: its config differs in {', '.join(changed)} "
+                "(only train.steps may change)"
+            )
+    directory.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(saved, to_yaml(cfg))
+    atomic_write_text(directory / "split.json", split.to_json())
+    meta = {"git_commit": _git_commit(), "versions": _versions()}
+    atomic_write_text(directory / "meta.json", json.dumps(meta, indent=2) + "\n")
+
+
+class MetricsLog:
+    """metrics.csv: one row per `log_every` updates; a resume drops rows past the checkpoint."""
+
+    def __init__(self, path: Path, keys: list[str], resume_step: int) -> None:
+        self.path = path
+        self.columns = ["step", *keys, "updates_per_s"]
+        rows: list[list[str]] = []
+        if resume_step and path.exists():
+            with path.open(newline="") as f:
+                rows = [r for r in list(csv.reader(f))[1:] if r and int(r[0]) <= resume_step]
+        with path.open("w", newline="") as f:
+            writer = csv.writer(f)
+            writer.writerow(self.columns)
+            writer.writerows(rows)
+
+    def write(self, step: int, losses: dict[str, float], rate: float) -> None:
+        """Append one row."""
+        with self.path.open("a", newline="") as f:
+            csv.writer(f).writerow(
+                [step, *(f"{losses[k]:.6g}" for k in self.columns[1:-1]), f"{rate:.2f}"]
+            )
+
+
+# --- checkpoints ---------------------------------------------------------------------------------
+
+
+def _save_checkpoint(directory: Path, agent: Any, sampler: Any, step: int) -> None:
+    state = {
+        "step": step,
+        "agent": agent.state_dict(),
+        # plain data only: torch.load(weights_only=True) refuses numpy RNG objects
+        "sampler_rng": json.dumps(sampler.rng_state()),
+        "torch_rng": torch.get_rng_state(),
+    }
+    tmp = directory / f".{CHECKPOINT}.tmp"
+    torch.save(state, tmp)
+    tmp.replace(directory / CHECKPOINT)
+
+
+def _load_checkpoint(directory: Path, agent: Any, sampler: Any, device: torch.device) -> int:
+    state = torch.load(directory / CHECKPOINT, map_location=device, weights_only=True)
+    agent.load_state_dict(state["agent"])
+    sampler.set_rng_state(json.loads(state["sampler_rng"]))
+    torch.set_rng_state(state["torch_rng"].cpu())
+    return int(state["step"])
+
+
+def _save_policy(directory: Path, cfg: Any, agent: Any) -> None:
+    state = {
+        "config": to_yaml(cfg),
+        "obs_dim": OBS_DIM,
+        "action_dim": ACTION_DIM,
+        "actor": agent.actor.state_dict(),
+    }
+    tmp = directory / f".{POLICY}.tmp"
+    torch.save(state, tmp)
+    tmp.replace(directory / POLICY)
+
+
+# --- training ------------------------------------------------------------------------------------
+
+
+def _to_tensors(batch: Any, device: torch.device) -> TensorBatch:
+    def tensor(x: np.ndarray, column: bool = False) -> torch.Tensor:
+        t = torch.from_numpy(x).to(device, non_blocking=True).float()
+        return t.unsqueeze(1) if column else t
+
+    return TensorBatch(
+        observations=tensor(batch.observations),
+        actions=tensor(batch.actions),
+        rewards=tensor(batch.rewards, column=True),
+        next_observations=tensor(batch.next_observations),
+        terminals=tensor(batch.terminals, column=True),
+    )
+
+
+def run_train(cfg: Any, *, resume: bool = False, progress: bool = True) -> TrainResult:
+    """Train the configured agent; see the module docstring for what the run directory holds."""
+    from tqdm import tqdm
+
+    from compo_offline.data import Sampler, find_task_file, load_tasks
+
+    opts = cfg.train
+    split = resolve_split(cfg)
+    directory = run_dir(cfg)
+    compositional = cfg.split is None and canonical_family(cfg.sampling.name) == "compositional"
+    expert = list(split.expert or ()) if compositional else []
+    expert_dataset = cfg.sampling.expert_dataset if compositional else cfg.dataset.name
+    missing = []
+    for task in split.train:
+        dataset = expert_dataset if task in expert else cfg.dataset.name
+        try:
+            find_task_file(cfg.data.root, dataset, task)
+        except UserError:
+            missing.append(f"{task} ({dataset})")
+    if missing:
+        raise TrainingError(
+            f"{len(missing)} train task(s) of the split have no data under {cfg.data.root}: "
+            f"{', '.join(missing)}"
+        )
+    if resume and not (directory / CHECKPOINT).exists():
+        raise TrainingError(f"nothing to resume: no {CHECKPOINT} in {directory}")
+    _prepare_run_dir(cfg, directory, split, resume)
+
+    if opts.threads is not None:
+        torch.set_num_threads(opts.threads)
+    replay = load_tasks(
+        cfg.data.root,
+        cfg.dataset.name,
+        split.train,
+        expert_tasks=expert,
+        expert_dataset=expert_dataset,
+        obs_dtype=opts.obs_dtype,
+        cache_dir=opts.cache_dir,
+    )
+    if replay.observations.shape[1] != OBS_DIM:
+        raise TrainingError(
+            f"observations have {replay.observations.shape[1]} dims; training needs {OBS_DIM}"
+        )
+    device = resolve_device(cfg.device)
+    batch_size = len(replay.tasks) * opts.batch_per_task
+    sampler = Sampler(
+        replay, batch_size=batch_size, balanced=opts.balanced, seed=cfg.seed, reuse=True
+    )
+    torch.manual_seed(cfg.seed)
+    agent = build_algorithm(cfg, OBS_DIM, ACTION_DIM, device, compile_networks=opts.compile)
+    step = _load_checkpoint(directory, agent, sampler, device) if resume else 0
+    autocast = torch.autocast(device.type, dtype=torch.bfloat16) if opts.bf16 else nullcontext()
+
+    metrics: MetricsLog | None = None
+    losses: dict[str, float] = {}
+    bar = tqdm(total=opts.steps, initial=step, disable=not progress, unit="upd", dynamic_ncols=True)
+    window_start, window_steps = time.perf_counter(), 0
+    try:
+        while step < opts.steps:
+            with autocast:
+                losses = agent.update(_to_tensors(sampler.sample(), device))
+            bad = {k: v for k, v in losses.items() if not math.isfinite(v)}
+            if bad:
+                raise TrainingError(
+                    f"training diverged at step {step + 1}: "
+                    + ", ".join(f"{k} = {v}" for k, v in bad.items())
+                    + f"; the last good checkpoint is kept in {directory / CHECKPOINT}"
+                )
+            step += 1
+            window_steps += 1
+            bar.update(1)
+            if metrics is None:
+                metrics = MetricsLog(directory / METRICS, list(losses), step - 1 if resume else 0)
+            if step % opts.log_every == 0 or step == opts.steps:
+                rate = window_steps / max(time.perf_counter() - window_start, 1e-9)
+                metrics.write(step, losses, rate)
+                bar.set_postfix(
+                    {**{k: f"{v:.4g}" for k, v in losses.items()}, "upd/s": f"{rate:.1f}"}
+                )
+                window_start, window_steps = time.perf_counter(), 0
+            if step % opts.checkpoint_every == 0:
+                _save_checkpoint(directory, agent, sampler, step)
+    except KeyboardInterrupt:
+        _save_checkpoint(directory, agent, sampler, step)
+        raise
+    finally:
+        bar.close()
+    _save_checkpoint(directory, agent, sampler, step)
+    _save_policy(directory, cfg, agent)
+    return TrainResult(directory, step, losses)
+
+
+# --- policies for evaluation ---------------------------------------------------------------------
+
+
+class Policy:
+    """A trained actor: `act(observations) -> actions` on numpy arrays, deterministic."""
+
+    def __init__(self, agent: Any, device: torch.device) -> None:
+        self._agent = agent
+        self.device = device
+
+    def act(self, observations: np.ndarray) -> np.ndarray:
+        """(B, 93) or (93,) float observations → actions in [-1, 1]."""
+        obs = torch.as_tensor(np.asarray(observations, dtype=np.float32), device=self.device)
+        single = obs.ndim == 1
+        actions = self._agent.act(obs.unsqueeze(0) if single else obs).cpu().numpy()
+        return actions[0] if single else actions
+
+
+def load_policy(directory: str | Path, device: str = "cpu") -> Policy:
+    """The policy of a finished run directory (its policy.pt)."""
+    path = Path(directory) / POLICY
+    if not path.is_file():
+        raise TrainingError(f"no {POLICY} in {directory}: the run has not finished")
+    state = torch.load(path, map_location=device, weights_only=True)
+    cfg = OmegaConf.create(state["config"])
+    target = resolve_device(device)
+    agent = build_algorithm(cfg, state["obs_dim"], state["action_dim"], target)
+    agent.actor.load_state_dict(state["actor"])
+    return Policy(agent, target)

@@ -1,0 +1,148 @@
+"""`compo train` end to end on tiny synthetic data: run directory, resume, refusals, policies."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from compo_offline.cli import app
+from compo_offline.config import compose
+from compo_offline.tasks import Task
+from compo_offline.train import TrainingError, load_policy, run_dir, run_train
+from tests.data.synthetic_data import write_task
+
+TASKS = [
+    Task.parse(n)
+    for n in (
+        "IIWA_Box_None_Push",
+        "Jaco_Plate_GoalWall_Shelf",
+        "Panda_Hollowbox_ObjectWall_Trashcan",
+    )
+]
+
+
+@pytest.fixture(scope="module")
+def data_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("data")
+    for i, task in enumerate(TASKS):
+        write_task(root, "expert", task, count=6, first_seed=10 * i)
+    return root
+
+
+@pytest.fixture(scope="module")
+def split_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    path = tmp_path_factory.mktemp("split") / "three.json"
+    path.write_text(
+        json.dumps({"train": [t.to_list() for t in TASKS[:2]], "test": [TASKS[2].to_list()]})
+    )
+    return path
+
+
+def config(data_root: Path, runs: Path, split_file: Path, *extra: str):
+    return compose("train", [f"data.root={data_root}", f"paths.runs={runs}", f"split={split_file}",
+                             "train.batch_per_task=16", "train.log_every=5", "train.checkpoint_every=10", *extra])  # fmt: skip
+
+
+def test_a_run_writes_its_directory_and_a_loadable_policy(
+    data_root: Path, split_file: Path, tmp_path: Path
+) -> None:
+    cfg = config(data_root, tmp_path, split_file, "algo=cp_iql", "train.steps=12")
+    result = run_train(cfg, progress=False)
+    assert result.run_dir == tmp_path / "expert" / "custom-three" / "cp_iql" / "seed_0"
+    assert result.steps == 12
+    files = {p.name for p in result.run_dir.iterdir()}
+    assert {
+        "config.yaml",
+        "split.json",
+        "meta.json",
+        "metrics.csv",
+        "checkpoint.pt",
+        "policy.pt",
+    } <= files
+    with (result.run_dir / "metrics.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    assert [int(r["step"]) for r in rows] == [5, 10, 12]
+    assert set(rows[0]) == {"step", "critic_loss", "value_loss", "actor_loss", "updates_per_s"}
+    meta = json.loads((result.run_dir / "meta.json").read_text())
+    assert "torch" in meta["versions"] and "git_commit" in meta
+    policy = load_policy(result.run_dir)
+    obs = torch.randn(4, 93).numpy()
+    obs[:, 45:61] = 0
+    obs[:, [45, 49, 53, 57]] = 1
+    actions = policy.act(obs)
+    assert actions.shape == (4, 8) and abs(actions).max() <= 1
+    assert policy.act(obs[0]).shape == (8,)
+
+
+def _agent_state(directory: Path) -> dict:
+    return torch.load(directory / "checkpoint.pt", weights_only=True)["agent"]
+
+
+@pytest.mark.parametrize("algo", ["bc", "iql"])
+def test_resume_equals_one_run_bit_for_bit(
+    data_root: Path, split_file: Path, tmp_path: Path, algo: str
+) -> None:
+    once = run_train(
+        config(data_root, tmp_path / "once", split_file, f"algo={algo}", "train.steps=20"),
+        progress=False,
+    )
+    first = config(data_root, tmp_path / "twice", split_file, f"algo={algo}", "train.steps=10")
+    run_train(first, progress=False)
+    second = run_train(
+        config(data_root, tmp_path / "twice", split_file, f"algo={algo}", "train.steps=20"),
+        resume=True,
+        progress=False,
+    )
+    a, b = _agent_state(once.run_dir), _agent_state(second.run_dir)
+
+    def flat(state, prefix=""):
+        for key, value in state.items():
+            if isinstance(value, dict):
+                yield from flat(value, f"{prefix}{key}.")
+            elif isinstance(value, torch.Tensor):
+                yield f"{prefix}{key}", value
+
+    pairs = dict(flat(b))
+    for key, value in flat(a):
+        assert torch.equal(value, pairs[key]), key
+    with (second.run_dir / "metrics.csv").open() as f:
+        assert [int(r["step"]) for r in csv.DictReader(f)] == [5, 10, 15, 20]
+
+
+def test_refusals(data_root: Path, split_file: Path, tmp_path: Path) -> None:
+    cfg = config(data_root, tmp_path, split_file, "train.steps=5")
+    run_train(cfg, progress=False)
+    with pytest.raises(TrainingError, match="holds a finished run; pass --resume"):
+        run_train(cfg, progress=False)
+    changed = config(data_root, tmp_path, split_file, "train.steps=5", "algo.learning_rate=0.01")
+    with pytest.raises(TrainingError, match=r"config differs in algo\.learning_rate"):
+        run_train(changed, resume=True, progress=False)
+    missing = compose(
+        "train", [f"data.root={data_root}", f"paths.runs={tmp_path}", "train.steps=5"]
+    )
+    with pytest.raises(
+        TrainingError, match=r"train task\(s\) of the split have no data .*\(expert\)"
+    ):
+        run_train(missing, progress=False)
+
+
+def test_run_directory_names() -> None:
+    cfg = compose("train", ["algo=cp_bc", "sampling=restricted", "element=IIWA", "seed=2"])
+    assert run_dir(cfg) == Path("runs/expert/restricted-IIWA/cp_bc/seed_2")
+    cfg = compose("train", ["dataset=medium-replay", "seed=1", "split_seed=4"])
+    assert run_dir(cfg) == Path("runs/medium-replay/uniform/bc/seed_1-split_4")
+
+
+def test_cli_train(data_root: Path, split_file: Path, tmp_path: Path) -> None:
+    args = ["train", f"data.root={data_root}", f"paths.runs={tmp_path}", f"split={split_file}",
+            "train.steps=4", "train.batch_per_task=8", "--algo", "bc"]  # fmt: skip
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    assert "custom-three/bc/seed_0" in result.output
+    again = CliRunner().invoke(app, args)
+    assert again.exit_code == 2 and "pass --resume" in again.output
