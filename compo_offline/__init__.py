@@ -1,3 +1,16 @@
 """compo-offline: offline compositional RL on the 256 CompoSuite tasks (robosuite 1.5 + MuJoCo)."""
 
+from __future__ import annotations
+
+from typing import Any
+
 __version__ = "0.1.0"
+
+
+def __getattr__(name: str) -> Any:
+    # `compo_offline.load_policy` without importing torch for every user of the package
+    if name == "load_policy":
+        from compo_offline.train import load_policy
+
+        return load_policy
+    raise AttributeError(f"module 'compo_offline' has no attribute {name!r}")

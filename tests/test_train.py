@@ -70,6 +70,9 @@ def test_a_run_writes_its_directory_and_a_loadable_policy(
     assert set(rows[0]) == {"step", "critic_loss", "value_loss", "actor_loss", "updates_per_s"}
     meta = json.loads((result.run_dir / "meta.json").read_text())
     assert "torch" in meta["versions"] and "git_commit" in meta
+    import compo_offline
+
+    assert compo_offline.load_policy is load_policy
     policy = load_policy(result.run_dir)
     obs = torch.randn(4, 93).numpy()
     obs[:, 45:61] = 0
@@ -146,3 +149,20 @@ def test_cli_train(data_root: Path, split_file: Path, tmp_path: Path) -> None:
     assert "custom-three/bc/seed_0" in result.output
     again = CliRunner().invoke(app, args)
     assert again.exit_code == 2 and "pass --resume" in again.output
+
+
+def test_divergence_stops_with_the_step_and_loss_named(
+    data_root: Path, split_file: Path, tmp_path: Path
+) -> None:
+    cfg = config(
+        data_root,
+        tmp_path,
+        split_file,
+        "algo=iql",
+        "train.steps=30",
+        "algo.critic_learning_rate=1e30",
+    )
+    with pytest.raises(
+        TrainingError, match=r"training diverged at step \d+: .*(nan|inf).*last good checkpoint"
+    ):
+        run_train(cfg, progress=False)

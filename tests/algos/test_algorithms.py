@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from contextlib import nullcontext
 
 import pytest
 import torch
@@ -73,3 +74,38 @@ def test_iql_update_matches_the_written_out_losses() -> None:
     info = agent.update(batch)
     assert info["critic_loss"] == pytest.approx(q_loss.item(), rel=1e-6)
     assert info["value_loss"] == pytest.approx(v_loss.item(), rel=1e-6)
+
+
+def _learn(algo: str, context, steps: int = 150) -> tuple[float, float]:
+    batch = synthetic_batch(128, seed=3)
+    weights = torch.randn(93, 8, generator=torch.Generator().manual_seed(0)) * 0.1
+    batch.actions = torch.tanh(batch.observations @ weights)
+    agent = make_algorithm(algo)
+    losses = []
+    for _ in range(steps + 1):
+        with context():  # per update, as run_train does: autocast caches cast weights inside
+            losses.append(agent.update(batch)["loss"])
+    return losses[0], losses[-1]
+
+
+def test_bf16_autocast_learns_like_fp32() -> None:
+    _, fp32 = _learn("cp_bc", nullcontext)
+    start, bf16 = _learn("cp_bc", lambda: torch.autocast("cpu", dtype=torch.bfloat16))
+    assert bf16 < 0.2 * start
+    assert bf16 == pytest.approx(fp32, rel=0.5)
+
+
+@pytest.mark.slow
+def test_compiled_networks_learn_like_eager() -> None:
+    from compo_offline.algos import build_algorithm
+    from compo_offline.config import compose
+
+    batch = synthetic_batch(128, seed=3)
+    losses = []
+    for compiled in (False, True):
+        torch.manual_seed(0)
+        agent = build_algorithm(
+            compose("train", ["algo=bc"]), 93, 8, torch.device("cpu"), compile_networks=compiled
+        )
+        losses.append([agent.update(batch)["loss"] for _ in range(20)])
+    assert losses[1] == pytest.approx(losses[0], rel=1e-4)
