@@ -173,6 +173,8 @@ class TrainOptions:
     balanced: bool = False  # equal rows per task in every batch instead of uniform over rows
     log_every: int = 1000  # updates between metrics.csv rows
     checkpoint_every: int = 10_000  # updates between checkpoints
+    eval_every: int | None = None  # updates between online evaluations (None: off)
+    eval_tasks: int = 4  # train tasks rolled out at each evaluation (one window each)
     obs_dtype: str = "float32"  # float16 halves the observations' memory
     cache_dir: str | None = None  # memory-mapped .npy cache for data larger than RAM
     bf16: bool = False  # bfloat16 autocast

@@ -170,12 +170,11 @@ class MetricsLog:
             writer.writerow(self.columns)
             writer.writerows(rows)
 
-    def write(self, step: int, losses: dict[str, float], rate: float) -> None:
-        """Append one row."""
+    def write(self, step: int, values: dict[str, float], rate: float) -> None:
+        """Append one row; columns without a value this time (evaluation) stay empty."""
+        cells = [f"{values[k]:.6g}" if k in values else "" for k in self.columns[1:-1]]
         with self.path.open("a", newline="") as f:
-            csv.writer(f).writerow(
-                [step, *(f"{losses[k]:.6g}" for k in self.columns[1:-1]), f"{rate:.2f}"]
-            )
+            csv.writer(f).writerow([step, *cells, f"{rate:.2f}"])
 
 
 # --- checkpoints ---------------------------------------------------------------------------------
@@ -212,6 +211,37 @@ def _save_policy(directory: Path, cfg: Any, agent: Any) -> None:
     tmp = directory / f".{POLICY}.tmp"
     torch.save(state, tmp)
     tmp.replace(directory / POLICY)
+
+
+class _Evaluator:
+    """`train.eval_every`: a window on the first `train.eval_tasks` train tasks; the pool stays."""
+
+    KEYS = ("eval_return", "eval_success")
+
+    def __init__(self, cfg: Any, tasks: Any, agent: Any, device: torch.device) -> None:
+        from compo_offline.envs import VectorEnv
+
+        chosen = list(tasks)[: cfg.train.eval_tasks]
+        kwargs = {"horizon": cfg.env.horizon}
+        self._pool = VectorEnv(chosen, num_workers=min(2, len(chosen)), env_kwargs=kwargs)
+        self._policy = Policy(agent, device)
+        self._horizon = cfg.env.horizon
+        self._seed = cfg.seed
+
+    def evaluate(self, step: int) -> dict[str, float]:
+        """Mean return and success over the tasks, one window each."""
+        from compo_offline.evaluate import rollout_window
+
+        seed = self._seed + step
+        result = rollout_window(self._policy.act, self._pool, seed=seed, horizon=self._horizon)
+        return {
+            "eval_return": float(result.returns.mean()),
+            "eval_success": float(result.successes.mean()),
+        }
+
+    def close(self) -> None:
+        """Stop the env workers."""
+        self._pool.close()
 
 
 # --- training ------------------------------------------------------------------------------------
@@ -284,6 +314,7 @@ def run_train(cfg: Any, *, resume: bool = False, progress: bool = True) -> Train
     step = _load_checkpoint(directory, agent, sampler, device) if resume else 0
     autocast = torch.autocast(device.type, dtype=torch.bfloat16) if opts.bf16 else nullcontext()
 
+    evaluator = _Evaluator(cfg, split.train, agent, device) if opts.eval_every else None
     metrics: MetricsLog | None = None
     losses: dict[str, float] = {}
     bar = tqdm(total=opts.steps, initial=step, disable=not progress, unit="upd", dynamic_ncols=True)
@@ -303,7 +334,10 @@ def run_train(cfg: Any, *, resume: bool = False, progress: bool = True) -> Train
             window_steps += 1
             bar.update(1)
             if metrics is None:
-                metrics = MetricsLog(directory / METRICS, list(losses), step - 1 if resume else 0)
+                keys = [*losses, *(_Evaluator.KEYS if evaluator else ())]
+                metrics = MetricsLog(directory / METRICS, keys, step - 1 if resume else 0)
+            if evaluator is not None and step % opts.eval_every == 0:
+                losses = {**losses, **evaluator.evaluate(step)}
             if step % opts.log_every == 0 or step == opts.steps:
                 rate = window_steps / max(time.perf_counter() - window_start, 1e-9)
                 metrics.write(step, losses, rate)
@@ -318,6 +352,8 @@ def run_train(cfg: Any, *, resume: bool = False, progress: bool = True) -> Train
         raise
     finally:
         bar.close()
+        if evaluator is not None:
+            evaluator.close()
     _save_checkpoint(directory, agent, sampler, step)
     _save_policy(directory, cfg, agent)
     return TrainResult(directory, step, losses)

@@ -166,3 +166,45 @@ def test_divergence_stops_with_the_step_and_loss_named(
         TrainingError, match=r"training diverged at step \d+: .*(nan|inf).*last good checkpoint"
     ):
         run_train(cfg, progress=False)
+
+
+@pytest.mark.sim
+def test_eval_every_logs_online_return_and_success(
+    data_root: Path, split_file: Path, tmp_path: Path
+) -> None:
+    cfg = config(data_root, tmp_path, split_file, "train.steps=10", "train.eval_every=10", "train.eval_tasks=2",
+                 "env.horizon=5")  # fmt: skip
+    result = run_train(cfg, progress=False)
+    with (result.run_dir / "metrics.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    assert rows[0]["eval_return"] == ""  # step 5: no evaluation
+    last = rows[-1]
+    assert 0.0 <= float(last["eval_return"]) <= 5.0 and float(last["eval_success"]) in (
+        0.0,
+        0.5,
+        1.0,
+    )
+
+
+def test_ctrl_c_saves_a_checkpoint(
+    data_root: Path, split_file: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from compo_offline.algos import BC
+
+    calls = {"n": 0}
+    update = BC.update
+
+    def interrupted(self, batch):
+        calls["n"] += 1
+        if calls["n"] == 8:
+            raise KeyboardInterrupt
+        return update(self, batch)
+
+    monkeypatch.setattr(BC, "update", interrupted)
+    cfg = config(data_root, tmp_path, split_file, "train.steps=20")
+    with pytest.raises(KeyboardInterrupt):
+        run_train(cfg, progress=False)
+    state = torch.load(run_dir(cfg) / "checkpoint.pt", weights_only=True)
+    assert state["step"] == 7
+    monkeypatch.setattr(BC, "update", update)
+    assert run_train(cfg, resume=True, progress=False).steps == 20
