@@ -13,7 +13,6 @@ the start of that substep.
 
 from __future__ import annotations
 
-import itertools
 import math
 from typing import Any, Final, SupportsFloat
 
@@ -21,7 +20,7 @@ import gymnasium
 import mujoco
 import numpy as np
 
-from compo_offline.envs.control import run_substeps
+from compo_offline.envs.control import fill_observation, run_substeps
 from compo_offline.envs.models import (
     OBJECTS,
     OBSTACLE_POSES,
@@ -46,27 +45,6 @@ OBJECT_Z_OFFSET: Final = 0.02
 
 class ActionError(UserError):
     """An action of the wrong shape or with non-finite entries."""
-
-
-def relative_poses(
-    positions: np.ndarray,
-    quats: np.ndarray,
-    eef_pos: np.ndarray,
-    eef_rot: np.ndarray,
-    eef_quat: np.ndarray,
-) -> tuple[np.ndarray, np.ndarray]:
-    """World poses (rows; quaternions wxyz) in the eef frame: positions, and xyzw quaternions.
-
-    The quaternion sign follows robosuite's `mat2quat` (w >= 0; at w == 0 we take x >= 0).
-    """
-    rel_pos = (positions - eef_pos) @ eef_rot  # row-wise R_eefᵀ(p − p_eef)
-    w, x, y, z = eef_quat.tolist()
-    # rows of q_eef⁻¹ ⊗ q as a matrix acting on q = (w, x, y, z)
-    left_conj = np.array([[w, x, y, z], [-x, w, z, -y], [-y, -z, w, x], [-z, y, -x, w]])
-    q = quats @ left_conj.T
-    flip = (q[:, 0] < 0) | ((q[:, 0] == 0) & (q[:, 1] < 0))
-    q[flip] *= -1.0
-    return rel_pos, q[:, [1, 2, 3, 0]]
 
 
 def _uniform(rng: np.random.Generator, low: float, high: float) -> float:
@@ -164,7 +142,7 @@ class CompoSuiteEnv(gymnasium.Env[np.ndarray, np.ndarray]):
             self._obs[self._layout.task_id_slice] = self._layout.encode_task(self.task)
         # object, obstacle (a stand-in row when there is none) and goal marker
         self._pose_bodies = np.array([self._obj_body, self._obstacle_body or 0, self._goal_body])
-        self._pose_span, self._obj_to_goal, self._proprio = self._observation_spans()
+        self._obj_to_goal, self._proprio = self._observation_spans()
         self.observation_space = gymnasium.spaces.Box(
             -np.inf, np.inf, shape=(self._layout.dim,), dtype=np.float32
         )
@@ -177,20 +155,19 @@ class CompoSuiteEnv(gymnasium.Env[np.ndarray, np.ndarray]):
         self._timestep = 0
         self._episode_over = True
 
-    def _observation_spans(self) -> tuple[slice, slice, slice]:
-        """The three pose blocks, obj_to_goal and the proprio block, checked against the layout."""
+    def _observation_spans(self) -> tuple[slice, slice]:
+        """obj_to_goal and the proprio block, after checking the layout the kernel writes.
+
+        `fill_observation` writes the object, obstacle and goal blocks as 14 entries each from 0.
+        """
         fields = self._layout.fields
-        names = [f"{body}_{part}" for body in ("obj", "obstacle", "goal")
-                 for part in ("pos", "quat", "to_eef_pos", "to_eef_quat")]  # fmt: skip
-        starts = [fields[n].start for n in names]
-        if (
-            starts != sorted(starts)
-            or fields[names[0]].start != 0
-            or any(fields[a].stop != fields[b].start for a, b in itertools.pairwise(names))
-        ):
-            raise RuntimeError("observation layout: the pose blocks are not contiguous")
-        proprio = self._layout.groups["robot0_proprio-state"]
-        return slice(0, fields[names[-1]].stop), fields["obj_to_goal"], proprio
+        position = 0
+        for body in ("obj", "obstacle", "goal"):
+            for part, width in (("pos", 3), ("quat", 4), ("to_eef_pos", 3), ("to_eef_quat", 4)):
+                if fields[f"{body}_{part}"] != slice(position, position + width):
+                    raise RuntimeError(f"observation layout: {body}_{part} is not where expected")
+                position += width
+        return fields["obj_to_goal"], self._layout.groups["robot0_proprio-state"]
 
     def _check_contiguous(self) -> None:
         """The compiled loop addresses the arm and gripper by start index and length."""
@@ -327,36 +304,28 @@ class CompoSuiteEnv(gymnasium.Env[np.ndarray, np.ndarray]):
         return self._reward_fn(state)
 
     def _observation(self) -> np.ndarray:
-        data, out = self.data, self._obs
-        eef_pos = data.site_xpos[self._grip_site]
-        eef_quat = data.xquat[self._hand_body]
-        positions = data.xpos[self._pose_bodies]
-        quats = data.xquat[self._pose_bodies]
-        if self._obstacle_body is None:
-            positions[1] = 0.0  # "no obstacle" is the zero pose, related as the identity rotation
-            quats[1] = (1.0, 0.0, 0.0, 0.0)
-        rel_pos, rel_quat = relative_poses(
-            positions, quats, eef_pos, data.xmat[self._hand_body].reshape(3, 3), eef_quat
+        data = self.data
+        fill_observation(
+            self._obs,
+            data.xpos,
+            data.xquat,
+            data.xmat,
+            data.site_xpos,
+            data.qpos,
+            data.qvel,
+            self._pose_bodies,
+            self._obstacle_body is not None,
+            self._grip_site,
+            self._hand_body,
+            int(self._arm_qpos[0]),
+            int(self._arm_dof[0]),
+            len(self._arm_qpos),
+            self._finger_qpos,
+            self._finger_dof,
+            self._obj_to_goal.start,
+            self._proprio.start,
         )
-        xyzw = quats[:, [1, 2, 3, 0]]
-        if self._obstacle_body is None:
-            xyzw[1] = 0.0
-        # object-, obstacle- and goal-state blocks: [pos, quat, pos in eef, quat in eef] each
-        out[self._pose_span] = np.concatenate([positions, xyzw, rel_pos, rel_quat], axis=1).ravel()
-        out[self._obj_to_goal] = positions[2] - positions[0]
-        q = data.qpos[self._arm_qpos]
-        out[self._proprio] = np.concatenate(
-            [
-                np.cos(q),
-                np.sin(q),
-                data.qvel[self._arm_dof],
-                eef_pos,
-                eef_quat[[1, 2, 3, 0]],
-                data.qpos[self._finger_qpos],
-                data.qvel[self._finger_dof],
-            ]
-        )
-        return out.astype(np.float32)
+        return self._obs.astype(np.float32)
 
     # --- rendering ------------------------------------------------------------------------------
 

@@ -72,3 +72,76 @@ def run_substeps(
         for j in range(2):
             ctrl[grip_act + j] = grip_mid[j] + grip_half[j] * grip_state[j]
         _mj_step2(model, data)
+
+
+@numba.njit(nogil=True, cache=True)
+def fill_observation(
+    out: np.ndarray,
+    xpos: np.ndarray,
+    xquat: np.ndarray,
+    xmat: np.ndarray,
+    site_xpos: np.ndarray,
+    qpos: np.ndarray,
+    qvel: np.ndarray,
+    bodies: np.ndarray,
+    has_obstacle: bool,
+    grip_site: int,
+    hand_body: int,
+    arm_qpos: int,
+    arm_dof: int,
+    n_arm: int,
+    finger_qpos: np.ndarray,
+    finger_dof: np.ndarray,
+    obj_to_goal: int,
+    proprio: int,
+) -> None:  # pragma: no cover - compiled
+    """Write the observation (composuite.md §2.1) into `out` (task ids are left as they are).
+
+    `bodies` are the object, obstacle and goal-marker bodies; the pose blocks fill `out[0:42]`
+    as [pos, quat xyzw, pos in eef, quat in eef xyzw] each. Without an obstacle its pose is
+    zero, related to the gripper as the identity rotation at the world origin. Quaternions in
+    the eef frame take robosuite's sign: w >= 0 (at w == 0, x >= 0).
+    """
+    ex, ey, ez = site_xpos[grip_site, 0], site_xpos[grip_site, 1], site_xpos[grip_site, 2]
+    w, x, y, z = xquat[hand_body, 0], xquat[hand_body, 1], xquat[hand_body, 2], xquat[hand_body, 3]
+    for row in range(3):
+        body = bodies[row]
+        base = 14 * row
+        zero = row == 1 and not has_obstacle
+        if zero:
+            px = py = pz = 0.0
+            qw, qx, qy, qz = 1.0, 0.0, 0.0, 0.0
+            for k in range(7):
+                out[base + k] = 0.0
+        else:
+            px, py, pz = xpos[body, 0], xpos[body, 1], xpos[body, 2]
+            qw, qx, qy, qz = xquat[body, 0], xquat[body, 1], xquat[body, 2], xquat[body, 3]
+            out[base], out[base + 1], out[base + 2] = px, py, pz
+            out[base + 3], out[base + 4], out[base + 5], out[base + 6] = qx, qy, qz, qw
+        dx, dy, dz = px - ex, py - ey, pz - ez
+        for k in range(3):  # R_eefᵀ(p − p_eef): column k of the hand's rotation matrix
+            out[base + 7 + k] = (
+                xmat[hand_body, k] * dx + xmat[hand_body, 3 + k] * dy + xmat[hand_body, 6 + k] * dz
+            )
+        # q_eef⁻¹ ⊗ q
+        rw = w * qw + x * qx + y * qy + z * qz
+        rx = w * qx - x * qw - y * qz + z * qy
+        ry = w * qy + x * qz - y * qw - z * qx
+        rz = w * qz - x * qy + y * qx - z * qw
+        if rw < 0.0 or (rw == 0.0 and rx < 0.0):
+            rw, rx, ry, rz = -rw, -rx, -ry, -rz
+        out[base + 10], out[base + 11], out[base + 12], out[base + 13] = rx, ry, rz, rw
+    for k in range(3):
+        out[obj_to_goal + k] = xpos[bodies[2], k] - xpos[bodies[0], k]
+    p = proprio
+    for j in range(n_arm):
+        angle = qpos[arm_qpos + j]
+        out[p + j] = np.cos(angle)
+        out[p + n_arm + j] = np.sin(angle)
+        out[p + 2 * n_arm + j] = qvel[arm_dof + j]
+    p += 3 * n_arm
+    out[p], out[p + 1], out[p + 2] = ex, ey, ez
+    out[p + 3], out[p + 4], out[p + 5], out[p + 6] = x, y, z, w
+    for j in range(2):
+        out[p + 7 + j] = qpos[finger_qpos[j]]
+        out[p + 9 + j] = qvel[finger_dof[j]]
