@@ -12,8 +12,9 @@ each layer is one batched matmul. Routing is computed once per forward from the 
 
 from __future__ import annotations
 
+import functools
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import cast
 
@@ -29,7 +30,13 @@ MODULE_INPUTS = {
     "objective": "goal-state",
     "robot": "robot0_proprio-state",
 }
-ACTIVATIONS = {"relu": nn.ReLU, "tanh": nn.Tanh, "identity": nn.Identity}
+# ReLU in place: the layers' backward passes do not need their outputs (8-12% of an IQL step).
+ACTIVATIONS: dict[str, Callable[[], nn.Module]] = {
+    "relu": functools.partial(nn.ReLU, inplace=True),
+    "tanh": nn.Tanh,
+    "identity": nn.Identity,
+}
+BF16_WIDTH_MULTIPLE = 32  # oneDNN rebuilds bf16 kernels for every new shape: keep widths few
 INITS = ("rlkit", "torch")
 
 
@@ -60,6 +67,8 @@ class Routing:
         sorted_module = module[order]
         slot_sorted = torch.arange(batch, device=module.device) - starts[sorted_module]
         width = int(counts.max()) if batch else 0
+        if torch.is_autocast_enabled("cpu"):
+            width = -(-width // BF16_WIDTH_MULTIPLE) * BF16_WIDTH_MULTIPLE
         padded = torch.full(
             (one_hot.shape[1], width), batch, dtype=torch.long, device=module.device
         )
@@ -91,7 +100,7 @@ class ModuleStack(nn.Module):
         prev_dim: int,
         sizes: Sequence[int],
         depth: int,
-        act: type[nn.Module],
+        act: Callable[[], nn.Module],
     ) -> None:
         super().__init__()
         first = max(depth, 0)
