@@ -161,9 +161,23 @@ def _config_command(name: str, summary: str) -> None:
     app.command(name)(command)
 
 
-_config_command(
-    "collect", "Collect an offline dataset with behaviour agents (not implemented yet)."
-)
+@app.command()
+@_user_errors
+def collect(
+    overrides: Overrides = None,
+    dataset: DatasetOpt = None,
+    seed: SeedOpt = None,
+    multirun: Multirun = False,
+) -> None:
+    """Collect an offline dataset with behaviour agents (warmstart so far: per-task SAC)."""
+    from compo_offline.collect import run_collect
+    from compo_offline.config import compose
+
+    _no_multirun(multirun)
+    for path in run_collect(
+        compose("collect", merge_shorthands(overrides, dataset=dataset, seed=seed))
+    ):
+        typer.echo(str(path))
 
 
 @app.command()

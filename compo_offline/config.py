@@ -117,6 +117,7 @@ class PPOConfig:
     log_std_init: float = 0.0  # fixed log-std of the arm joints
     gripper_log_std: float = -0.5
     success_targets: dict[str, float] = field(default_factory=dict)  # dataset -> success rate
+    checkpoint: str | None = None  # collect from this agent instead of training one
 
 
 @dataclass
@@ -132,6 +133,7 @@ class SACConfig:
     update_after: int = 1000
     update_every: int = 50
     hidden_sizes: list[int] = field(default_factory=lambda: [256, 256])
+    checkpoint: str | None = None  # collect from this agent instead of training one
 
 
 @dataclass
@@ -167,6 +169,13 @@ class SplitConfig(SharedConfig):
 
 
 @dataclass
+class CollectConfig(SharedConfig):
+    tasks: Any = "all"  # all, a list of task names, or a split file (every task it lists)
+    transitions_per_task: int = 1_000_000
+    workers: int = 1  # processes collecting different tasks at once
+
+
+@dataclass
 class TrainOptions:
     steps: int = 50_000  # total gradient updates (the yaml defaults it to algo.steps)
     batch_per_task: int = 256  # batch = #train tasks × this
@@ -190,6 +199,12 @@ class TrainConfig(SharedConfig):
 @dataclass
 class DemoOptions:
     out: str = "runs/demo"  # everything the demo writes goes below this folder
+    tasks: list[str] = field(
+        default_factory=lambda: ["Panda_Box_None_Push", "Jaco_Plate_GoalWall_Shelf"]
+    )
+    transitions_per_task: int = 2000
+    train_steps: int = 200
+    algos: list[str] = field(default_factory=lambda: ["bc", "iql", "cp_bc"])
 
 
 @dataclass
@@ -199,7 +214,7 @@ class DemoConfig(SharedConfig):
 
 SCHEMAS: Final[dict[str, type[SharedConfig]]] = {
     "split": SplitConfig,
-    "collect": SharedConfig,
+    "collect": CollectConfig,
     "train": TrainConfig,
     "eval": SharedConfig,
     "report": SharedConfig,

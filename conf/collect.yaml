@@ -1,6 +1,10 @@
-# compo collect
+# compo collect: behaviour agents write <data.root>/<dataset>/<Task>/data.hdf5.
 defaults:
   - shared
   - _self_
   - experiment: null
   - debug: null
+
+tasks: all                      # all | [IIWA_Box_None_Push, ...] | a split file (all its tasks)
+transitions_per_task: 1000000   # rows per task
+workers: 1                      # processes collecting different tasks at once

@@ -1,4 +1,4 @@
-# compo demo: the whole pipeline, small.
+# compo demo: the whole pipeline, small (a couple of minutes on 2 cores).
 defaults:
   - shared
   - _self_
@@ -6,4 +6,8 @@ defaults:
   - debug: null
 
 demo:
-  out: ${paths.runs}/demo   # everything the demo writes goes below this folder
+  out: ${paths.runs}/demo          # everything the demo writes goes below this folder
+  tasks: [Panda_Box_None_Push, Jaco_Plate_GoalWall_Shelf]
+  transitions_per_task: 2000       # warmstart rows per task (per-task SAC)
+  train_steps: 200                 # updates per algorithm
+  algos: [bc, iql, cp_bc]

@@ -1,11 +1,12 @@
 # Keys shared by every subcommand, so that the commands compose (one override means the same
 # thing to `split`, `collect`, `train`, `eval` and `report`).
 defaults:
+  # network and behaviour first: the algo and dataset options override them (cp_*, warmstart)
+  - network: mlp
+  - behaviour: ppo
   - dataset: expert
   - sampling: uniform
-  - network: mlp     # before algo: cp_bc / cp_iql override it
   - algo: bc
-  - behaviour: ppo
   - env: composuite
 
 data:

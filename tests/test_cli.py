@@ -108,7 +108,7 @@ def test_check_fails_on_a_bad_file_and_names_it(runner: CliRunner, tmp_path: Pat
     assert "1 of 2 split files failed the checks" in result.output
 
 
-@pytest.mark.parametrize("command", ["collect", "eval", "report"])
+@pytest.mark.parametrize("command", ["eval", "report"])
 def test_unbuilt_commands_say_so_and_fail(runner: CliRunner, command: str) -> None:
     result = runner.invoke(app, [command])
     assert result.exit_code == 1
@@ -130,13 +130,22 @@ def test_shorthands_equal_overrides(runner: CliRunner) -> None:
     )
 
 
-def test_demo_runs_the_split_stage_and_reports_the_skipped_ones(tmp_path: Path) -> None:
-    results = run_demo(compose("demo", [f"paths.runs={tmp_path}"]))
+@pytest.mark.sim
+def test_demo_runs_every_built_stage_and_reports_the_skipped_ones(tmp_path: Path) -> None:
+    overrides = [f"paths.runs={tmp_path}", "demo.transitions_per_task=300", "demo.train_steps=20",
+                 "demo.algos=[bc,cp_bc]"]  # fmt: skip
+    results = run_demo(compose("demo", overrides))
     assert [(r.stage, r.ran) for r in results] == [
-        ("split", True), ("collect", False), ("train", False), ("eval", False), ("report", False),
+        ("split", True), ("collect", True), ("train", True), ("eval", False), ("report", False),
     ]  # fmt: skip
-    assert len(list((tmp_path / "demo" / "splits").glob("*/*.json"))) == 34
+    out = tmp_path / "demo"
+    assert len(list((out / "splits").glob("*/*.json"))) == 34
+    assert len(list((out / "data" / "warmstart").glob("*/data.hdf5"))) == 2
+    assert len(list((out / "runs").glob("warmstart/custom-demo_split/*/seed_0/policy.pt"))) == 2
     assert all("not implemented yet" in r.detail for r in results if not r.ran)
+    # a second run reuses what is there
+    again = run_demo(compose("demo", overrides))
+    assert [r.ran for r in again] == [r.ran for r in results]
 
 
 _IMPORT_PROBE = """

@@ -58,10 +58,18 @@ def test_presets_compose_with_every_command(command: str, preset: str) -> None:
     compose(command, [preset])
 
 
+# The commands each debug preset is for; elsewhere the schema rejects its keys.
+DEBUG_TARGETS = {"tiny": COMMANDS, "smoke": ("collect",)}
+
+
 @pytest.mark.parametrize("preset", options("debug"))
 def test_debug_presets_only_override_existing_keys(preset: str) -> None:
     for command in COMMANDS:
-        assert key_paths(compose(command, [f"debug={preset}"])) == key_paths(compose(command))
+        if command in DEBUG_TARGETS[preset]:
+            assert key_paths(compose(command, [f"debug={preset}"])) == key_paths(compose(command))
+        else:
+            with pytest.raises(ConfigError, match="unknown config key"):
+                compose(command, [f"debug={preset}"])
 
 
 @pytest.mark.parametrize("algo", options("algo"))

@@ -77,7 +77,8 @@ class DatasetWriter:
     """Streams whole episodes of one task into `<root>/<dataset>/<Task>/data.hdf5`.
 
     Opening an unfinished task resumes it: `episodes` and `rows` say what is already committed,
-    and the policy and config must be the ones it was started with.
+    and the policy and config must be the ones it was started with. `fresh=True` discards the
+    unfinished part instead (for collectors that cannot continue where they stopped).
     """
 
     def __init__(
@@ -90,6 +91,7 @@ class DatasetWriter:
         config: Mapping[str, Any],
         compression: str | None = "gzip",
         durable: bool = True,
+        fresh: bool = False,
     ) -> None:
         if compression not in COMPRESSIONS:
             raise DatasetError(f"compression {compression!r}; valid: gzip, None")
@@ -110,7 +112,8 @@ class DatasetWriter:
         if self.path.exists():
             shutil.rmtree(self._partial, ignore_errors=True)  # left by a kill after the commit
             raise DatasetError(f"{self.path} is already complete; delete it to collect again")
-        self.rows, self.episodes = self._resume() if self._has_progress() else self._start()
+        resume = self._has_progress() and not fresh  # fresh: discard an unfinished partial
+        self.rows, self.episodes = self._resume() if resume else self._start()
         self._files: dict[str, IO[bytes]] = {
             key: open(self._raw(key), "ab")  # noqa: SIM115 (closed by close())
             for key in STORED_KEYS
@@ -123,7 +126,7 @@ class DatasetWriter:
         return (self._partial / PROGRESS).is_file()
 
     def _start(self) -> tuple[int, int]:
-        shutil.rmtree(self._partial, ignore_errors=True)  # nothing was committed in it
+        shutil.rmtree(self._partial, ignore_errors=True)  # nothing committed, or fresh=True
         self._partial.mkdir(parents=True)
         for key in STORED_KEYS:
             self._raw(key).touch()

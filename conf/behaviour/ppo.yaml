@@ -17,3 +17,4 @@ gripper_log_std: -0.5
 success_targets:      # per-task success at which a snapshot is saved for each dataset
   medium: 0.3
   expert: 0.9
+checkpoint: null      # collect from this agent instead of training one

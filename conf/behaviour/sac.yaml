@@ -10,3 +10,4 @@ start_steps: 10000
 update_after: 1000
 update_every: 50
 hidden_sizes: [256, 256]
+checkpoint: null      # collect from this agent instead of training one
