@@ -18,7 +18,6 @@ import datetime
 import platform
 import sys
 import time
-import types
 from typing import Any
 
 import gymnasium
@@ -35,10 +34,6 @@ TARGET = 950.0
 
 def inverted_pendulum(task: Any, **kwargs: Any) -> gymnasium.Env:
     """InvertedPendulum-v5 with actions rescaled to [-1, 1] (`task` only names the pool slot)."""
-    try:
-        import imageio  # noqa: F401
-    except ImportError:  # gymnasium's MuJoCo package imports it for rendering only
-        sys.modules["imageio"] = types.ModuleType("imageio")
     env = gymnasium.make("InvertedPendulum-v5", **kwargs)
     return gymnasium.wrappers.RescaleAction(env, -1.0, 1.0)
 
