@@ -335,7 +335,7 @@ def arena_xml(objective: str) -> str:
 
 
 def _return_freed_memory() -> None:
-    """Hand the compiler's freed heap back to the OS (glibc keeps it otherwise: ~100 MB/env)."""
+    """Hand the compiler's freed heap back to the OS (glibc keeps it: ~26 MB per env built)."""
     with contextlib.suppress(OSError, AttributeError):  # not glibc: nothing to do
         ctypes.CDLL("libc.so.6").malloc_trim(0)
 
