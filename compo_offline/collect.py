@@ -1,18 +1,27 @@
 """`compo collect`: behaviour agents write offline datasets through the store's writer.
 
-warmstart: one SAC agent per task runs `transitions_per_task` environment steps, and every
-transition it sees is the dataset (composuite.md §7.2, paper.md). The last, unfinished episode is
-cut with a timeout at its final row, so each task holds exactly the budget. Actions are stored as
-executed: sampled (uniformly during SAC's first `start_steps`), clipped to [-1, 1].
+- warmstart: one SAC agent per task runs `transitions_per_task` environment steps, and every
+  transition it sees is the dataset (composuite.md §7.2, paper.md).
+- expert / medium: one multi-task PPO run over the task set (`behaviour/ppo_run.py`) saves, per
+  task, the policy at which it first reached the dataset's success target; that policy's
+  stochastic actions collect the task's rows. A task that never reached it is collected from its
+  best snapshot, with `threshold_reached: false` in meta.json and a warning.
+- medium-replay: the PPO run's transitions of a task until it reached the medium target,
+  subsampled by whole trajectories to the budget (`data/subsample.py`).
 
-A finished task (its data.hdf5 exists) is skipped; an interrupted one starts over, since SAC's
-replay buffer is not checkpointed, so no transition of the interrupted run is kept or duplicated.
-The datasets of the PPO agent (expert, medium, medium-replay) are not built yet.
+The last, unfinished episode of a task is cut with a timeout at its final row, so each task holds
+exactly the budget. Actions are stored as executed: sampled, clipped to [-1, 1].
+
+A finished task (its data.hdf5 exists) is skipped; an interrupted one starts over (the SAC replay
+buffer and the samplers are not checkpointed), so no row of the interrupted attempt is kept or
+duplicated. The PPO run itself resumes from its checkpoint and is reused by the other datasets.
 """
 
 from __future__ import annotations
 
 import shutil
+import sys
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Final
@@ -24,37 +33,46 @@ from compo_offline.splits import load_task_list
 from compo_offline.tasks import ACTION_DIM, OBS_DIM, Task, all_tasks, parse_tasks
 
 BYTES_PER_ROW: Final = 400  # ~0.4 GB per 1M rows while writing (raw parts + the assembled file)
-COLLECTORS: Final = {"warmstart": "sac"}
+COLLECTORS: Final = {"warmstart": "sac", "expert": "ppo", "medium": "ppo", "medium-replay": "ppo"}
 
 
 class CollectionError(UserError):
-    """A collection that cannot start: unknown dataset, tasks, no disk space."""
+    """A collection that cannot start: unknown dataset, tasks, no disk space, no agent."""
 
 
 _KEYS: Final = ("observations", "actions", "rewards", "terminals", "timeouts", "successes")
 
 
 @dataclass
-class _Episode:
-    """The rows of the episode being recorded."""
+class _Recorder:
+    """Turns a stream of transitions into whole episodes for a writer, and shows progress."""
 
+    writer: Any  # DatasetWriter
+    bar: Any  # tqdm
     rows: dict[str, list[Any]] = field(default_factory=lambda: {k: [] for k in _KEYS})
+    episodes: int = 0
+    successes: int = 0
 
-    def add(self, *row: Any) -> None:
-        """Append one row: observation, action, reward, terminal, timeout, success."""
+    def record(
+        self, obs: np.ndarray, action: np.ndarray, reward: float, terminated: bool,
+        truncated: bool, info: dict[str, Any],
+    ) -> None:  # fmt: skip
+        """One transition with the action as executed; an episode end writes the episode."""
+        timeout = truncated and not terminated  # the published convention
+        row = (obs, np.clip(action, -1.0, 1.0), reward, terminated, timeout, info.get("success"))
         for key, value in zip(_KEYS, row, strict=True):
             self.rows[key].append(value)
+        self.bar.update(1)
+        if terminated or truncated:
+            self._write(cut=False)
 
-    def clear(self) -> None:
-        """Start the next episode."""
-        self.rows = {k: [] for k in _KEYS}
+    def finish(self) -> None:
+        """Write the unfinished episode, cut with a timeout at its last row (budget reached)."""
+        if self.rows["rewards"]:
+            self._write(cut=True)
 
-    def __len__(self) -> int:
-        return len(self.rows["rewards"])
-
-    def arrays(self, cut: bool = False) -> dict[str, np.ndarray]:
-        """The episode as arrays; `cut` marks its last row as a timeout (budget reached)."""
-        out = {
+    def _write(self, cut: bool) -> None:
+        arrays = {
             "observations": np.asarray(self.rows["observations"], np.float32).reshape(-1, OBS_DIM),
             "actions": np.asarray(self.rows["actions"], np.float32).reshape(-1, ACTION_DIM),
             "rewards": np.asarray(self.rows["rewards"], np.float32),
@@ -63,8 +81,13 @@ class _Episode:
             "successes": np.asarray(self.rows["successes"], bool),
         }
         if cut:
-            out["timeouts"][-1] = True
-        return out
+            arrays["timeouts"][-1] = True
+        self.writer.add_episode(**arrays)
+        self.episodes += 1
+        self.successes += int(arrays["successes"].any())
+        rate = self.successes / self.episodes
+        self.bar.set_postfix(episodes=self.episodes, success=f"{rate:.0%}")
+        self.rows = {k: [] for k in _KEYS}
 
 
 def resolve_tasks(spec: Any) -> list[Task]:
@@ -93,10 +116,23 @@ def check_free_disk(root: Path, rows: int) -> None:
         )
 
 
+def _config_dict(node: Any) -> dict[str, Any]:
+    from omegaconf import OmegaConf
+
+    container = OmegaConf.to_container(node, resolve=True)
+    assert isinstance(container, dict)
+    return {str(k): v for k, v in container.items()}
+
+
+def _bar(task: Task, budget: int, progress: bool) -> Any:
+    from tqdm import tqdm
+
+    return tqdm(total=budget, desc=task.name, unit="step", disable=not progress, dynamic_ncols=True)
+
+
 def collect_warmstart_task(cfg: Any, task: Task, seed: int, progress: bool = True) -> Path:
     """Train one SAC agent on `task` and record every transition it sees."""
     from omegaconf import OmegaConf
-    from tqdm import tqdm
 
     from compo_offline.behaviour.sac import train_sac
     from compo_offline.data import DatasetWriter
@@ -109,46 +145,176 @@ def collect_warmstart_task(cfg: Any, task: Task, seed: int, progress: bool = Tru
         "seed": seed,
         "actions": "sampled (uniform for the first start_steps), clipped to [-1, 1] as executed",
     }
-    container = OmegaConf.to_container(sac_cfg, resolve=True)
-    assert isinstance(container, dict)
-    config = {str(k): v for k, v in container.items()}
     env = make(task, horizon=cfg.env.horizon)
-    episode = _Episode()
-    bar = tqdm(total=budget, desc=task.name, unit="step", disable=not progress, dynamic_ncols=True)
-    stats = {"episodes": 0, "successes": 0}
+    bar = _bar(task, budget, progress)
     with DatasetWriter(
-        cfg.data.root, "warmstart", task, policy=policy, config=config, fresh=True
+        cfg.data.root, "warmstart", task, policy=policy, config=_config_dict(sac_cfg), fresh=True
     ) as writer:
-
-        def record(
-            obs: np.ndarray,
-            action: np.ndarray,
-            reward: float,
-            terminated: bool,
-            truncated: bool,
-            next_obs: np.ndarray,
-            info: dict[str, Any],
-        ) -> None:
-            timeout = truncated and not terminated  # the published convention
-            success = bool(info.get("success", False))
-            episode.add(obs, np.clip(action, -1.0, 1.0), reward, terminated, timeout, success)
-            bar.update(1)
-            if terminated or truncated:
-                arrays = episode.arrays()
-                writer.add_episode(**arrays)
-                stats["episodes"] += 1
-                stats["successes"] += int(arrays["successes"].any())
-                rate = stats["successes"] / stats["episodes"]
-                bar.set_postfix(episodes=stats["episodes"], success=f"{rate:.0%}")
-                episode.clear()
-
-        train_sac(env, sac_cfg, seed=seed, on_transition=record, progress=False)
-        if len(episode):
-            writer.add_episode(**episode.arrays(cut=True))
+        recorder = _Recorder(writer, bar)
+        train_sac(
+            env,
+            sac_cfg,
+            seed=seed,
+            on_transition=lambda o, a, r, te, tr, _, info: recorder.record(o, a, r, te, tr, info),
+            progress=False,
+        )
+        recorder.finish()
         path = writer.finish()
     bar.close()
     env.close()
     return path
+
+
+def collect_snapshot_task(
+    cfg: Any, task: Task, seed: int, snapshot: Any, policy: dict[str, Any], progress: bool = True
+) -> Path:
+    """Roll out a PPO snapshot's stochastic policy on `task` for the budget and write the rows."""
+    import torch
+
+    from compo_offline.behaviour.ppo import sample_actions
+    from compo_offline.behaviour.ppo_run import load_snapshot
+    from compo_offline.data import DatasetWriter
+    from compo_offline.envs import make
+
+    torch.set_num_threads(1)  # one observation per step: threads only add overhead
+    actor, log_std = load_snapshot(snapshot.path)
+    generator = torch.Generator().manual_seed(seed)
+    budget = int(cfg.transitions_per_task)
+    env = make(task, horizon=cfg.env.horizon)
+    bar = _bar(task, budget, progress)
+    obs, _ = env.reset(seed=seed)
+    with DatasetWriter(
+        cfg.data.root, cfg.dataset.name, task, policy=policy,
+        config=_config_dict(cfg.behaviour), fresh=True,
+    ) as writer:  # fmt: skip
+        recorder = _Recorder(writer, bar)
+        for _ in range(budget):
+            with torch.no_grad():
+                sample, _ = sample_actions(actor, log_std, torch.from_numpy(obs[None]), generator)
+            action = np.clip(sample[0].numpy(), -1.0, 1.0)
+            next_obs, reward, terminated, truncated, info = env.step(action)
+            recorder.record(obs, action, float(reward), terminated, truncated, info)
+            obs = env.reset()[0] if terminated or truncated else next_obs
+        recorder.finish()
+        path = writer.finish()
+    bar.close()
+    env.close()
+    return path
+
+
+def collect_replay_task(
+    cfg: Any, task: Task, seed: int, run: Path, policy: dict[str, Any], progress: bool = True
+) -> Path:
+    """medium-replay: the PPO run's trajectories of `task`, subsampled to the budget."""
+    from compo_offline.behaviour.ppo_run import replay_file
+    from compo_offline.data import DatasetWriter
+    from compo_offline.data.subsample import episode_bounds, subsample_episodes, write_subsample
+
+    source = replay_file(run, task)
+    if not source.exists():
+        raise CollectionError(
+            f"the PPO run {run} holds no replay of {task.name} (trained with "
+            "behaviour.record_replay=false, or not finished); medium-replay needs it"
+        )
+    bounds = episode_bounds(source)
+    lengths = bounds[:, 1] - bounds[:, 0]
+    budget = int(cfg.transitions_per_task)
+    picks = subsample_episodes(lengths, budget, np.random.default_rng(seed))
+    policy = {**policy, "rows_seen": int(lengths.sum()), "subsampled": int(lengths.sum()) > budget}
+    with DatasetWriter(
+        cfg.data.root, "medium-replay", task, policy=policy,
+        config=_config_dict(cfg.behaviour), fresh=True,
+    ) as writer:  # fmt: skip
+        bar = _bar(task, sum(keep for _, keep in picks), progress)
+        write_subsample(source, writer, bounds, picks, bar)
+        return writer.finish()
+
+
+def _warn(message: str) -> None:
+    print(f"warning: {message}", file=sys.stderr, flush=True)
+
+
+def _ppo_source(cfg: Any, tasks: list[Task], progress: bool) -> Path:
+    """The PPO run directory (trained or resumed here unless given) or a snapshot file."""
+    from compo_offline.behaviour.ppo_run import PROGRESS, PPORun
+
+    given = cfg.behaviour.checkpoint
+    if given is None:
+        if cfg.behaviour.record_replay:
+            check_free_disk(Path(cfg.paths.runs), int(cfg.behaviour.steps))
+        return PPORun(cfg, tasks).train(progress=progress)
+    path = Path(given)
+    if path.is_dir() and (path / PROGRESS).is_file():
+        return path
+    if path.is_file() and path.suffix == ".pt":
+        return path
+    raise CollectionError(
+        f"behaviour.checkpoint={given}: not a PPO run directory (with {PROGRESS}) "
+        "or a snapshot file (snapshots/epoch_<k>.pt)"
+    )
+
+
+def _ppo_jobs(
+    cfg: Any, jobs: list[tuple[Task, int]], source: Path
+) -> list[tuple[Callable[..., Path], tuple[Any, ...]]]:
+    """(function, args) per task for expert, medium or medium-replay from a PPO source."""
+    from compo_offline.behaviour.ppo_run import (
+        ACTIONS,
+        REPLAY_TARGET,
+        Snapshot,
+        choose_snapshot,
+        replay_state,
+    )
+
+    dataset = cfg.dataset.name
+    targets = cfg.behaviour.success_targets
+    target_name = REPLAY_TARGET if dataset == "medium-replay" else dataset
+    if target_name not in targets:
+        raise CollectionError(
+            f"behaviour.success_targets has no {target_name!r} target; has {', '.join(targets)}"
+        )
+    target = float(targets[target_name])
+    out: list[tuple[Callable[..., Path], tuple[Any, ...]]] = []
+    for task, seed in jobs:
+        policy: dict[str, Any] = {"kind": "ppo", "seed": seed, "target_success": target}
+        if dataset == "medium-replay":
+            if source.is_file():
+                raise CollectionError("medium-replay needs a PPO run directory, not a snapshot")
+            state = replay_state(source, task)
+            reached = state["reached"]
+            policy |= {
+                "run": str(source),
+                "threshold_reached": reached is not None,
+                "success": None if reached is None else reached["success"],
+                "actions": ACTIONS,
+            }
+            if reached is None:
+                _warn(
+                    f"{task.name} never reached {target:.0%} success in the PPO run; its "
+                    "medium-replay holds the whole run (threshold_reached: false)"
+                )
+            out.append((collect_replay_task, (cfg, task, seed, source, policy)))
+            continue
+        if source.is_file():
+            snapshot = Snapshot(source, -1, float("nan"), None)
+            _warn(f"{task.name}: the success of {source} is not measured (threshold_reached: null)")
+        else:
+            snapshot = choose_snapshot(source, task, dataset)
+            if not snapshot.threshold_reached:
+                _warn(
+                    f"{task.name} never reached {dataset} success {target:.0%} "
+                    f"(best {snapshot.success:.0%} at epoch {snapshot.epoch}); collected from "
+                    "its best snapshot (threshold_reached: false)"
+                )
+        policy |= {
+            "snapshot": str(snapshot.path),
+            "epoch": snapshot.epoch,
+            "threshold_reached": snapshot.threshold_reached,
+            "success": None if np.isnan(snapshot.success) else snapshot.success,
+            "actions": ACTIONS,
+        }
+        out.append((collect_snapshot_task, (cfg, task, seed, snapshot, policy)))
+    return out
 
 
 def run_collect(cfg: Any, *, progress: bool = True) -> list[Path]:
@@ -158,12 +324,11 @@ def run_collect(cfg: Any, *, progress: bool = True) -> list[Path]:
     dataset = cfg.dataset.name
     if dataset not in COLLECTORS:
         raise CollectionError(
-            f"collecting dataset={dataset} is not implemented yet; "
-            f"implemented: {', '.join(COLLECTORS)}"
+            f"dataset={dataset} has no behaviour agent here; collectable: {', '.join(COLLECTORS)}"
         )
     if cfg.behaviour.kind != COLLECTORS[dataset]:
         raise CollectionError(f"dataset={dataset} is collected by behaviour={COLLECTORS[dataset]}")
-    if cfg.behaviour.checkpoint is not None:
+    if dataset == "warmstart" and cfg.behaviour.checkpoint is not None:
         raise CollectionError(
             "behaviour.checkpoint is not supported for warmstart: SAC data is its own training"
         )
@@ -171,20 +336,29 @@ def run_collect(cfg: Any, *, progress: bool = True) -> list[Path]:
     root = Path(cfg.data.root)
     files = {t: task_dir(root, cfg.dataset.folder, t) / "data.hdf5" for t in tasks}
     todo = [t for t in tasks if not files[t].exists()]
+    if not todo:
+        return [files[t] for t in tasks]
     check_free_disk(root, len(todo) * int(cfg.transitions_per_task))
     seed = 0 if cfg.seed is None else int(cfg.seed)
     index = {t: i for i, t in enumerate(all_tasks())}
     # a task's seed depends on the task, not on which other tasks are collected with it
-    jobs = [(task, seed + 10_000 * index[task]) for task in todo]
-    if cfg.workers <= 1 or len(jobs) <= 1:
-        for task, task_seed in jobs:
-            collect_warmstart_task(cfg, task, task_seed, progress)
+    seeded = [(task, seed + 10_000 * index[task]) for task in todo]
+    if dataset == "warmstart":
+        jobs = [(collect_warmstart_task, (cfg, task, s)) for task, s in seeded]
     else:
-        _collect_in_processes(cfg, jobs, progress)
+        jobs = _ppo_jobs(cfg, seeded, _ppo_source(cfg, tasks, progress))
+    in_process = cfg.workers <= 1 or len(jobs) <= 1 or dataset == "medium-replay"
+    if in_process:
+        for function, args in jobs:
+            function(*args, progress=progress)
+    else:
+        _collect_in_processes(cfg.workers, jobs, progress)
     return [files[t] for t in tasks]
 
 
-def _collect_in_processes(cfg: Any, jobs: list[tuple[Task, int]], progress: bool) -> None:
+def _collect_in_processes(
+    workers: int, jobs: list[tuple[Callable[..., Path], tuple[Any, ...]]], progress: bool
+) -> None:
     """One task per worker process at a time (`workers=`); a bar over the tasks."""
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -192,8 +366,8 @@ def _collect_in_processes(cfg: Any, jobs: list[tuple[Task, int]], progress: bool
     from tqdm import tqdm
 
     context = mp.get_context("spawn")  # MuJoCo is not fork-safe
-    with ProcessPoolExecutor(max_workers=cfg.workers, mp_context=context) as pool:
-        futures = {pool.submit(collect_warmstart_task, cfg, t, s, False): t for t, s in jobs}
+    with ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
+        futures = [pool.submit(function, *args, progress=False) for function, args in jobs]
         for future in tqdm(
             as_completed(futures), total=len(futures), unit="task", disable=not progress
         ):

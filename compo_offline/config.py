@@ -117,6 +117,10 @@ class PPOConfig:
     log_std_init: float = 0.0  # fixed log-std of the arm joints
     gripper_log_std: float = -0.5
     success_targets: dict[str, float] = field(default_factory=dict)  # dataset -> success rate
+    success_window: int = 10  # a task's success: its last this many training episodes
+    record_replay: bool = True  # keep each task's transitions until its medium target
+    stop_when_reached: bool = True  # stop once every task reached every target
+    network: Any = None  # the actor-critic's network config (compositional)
     checkpoint: str | None = None  # collect from this agent instead of training one
 
 

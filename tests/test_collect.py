@@ -69,7 +69,7 @@ def test_task_lists_and_refusals(tmp_path: Path) -> None:
     ]
     with pytest.raises(CollectionError, match="not 'all', a list"):
         resolve_tasks("nowhere.json")
-    with pytest.raises(CollectionError, match="collecting dataset=expert is not implemented yet"):
-        run_collect(compose("collect", ["dataset=expert"]), progress=False)
+    with pytest.raises(CollectionError, match="dataset=random has no behaviour agent here"):
+        run_collect(compose("collect", ["dataset=random"]), progress=False)
     with pytest.raises(CollectionError, match="not enough free disk"):
         run_collect(config(tmp_path, "transitions_per_task=100000000000"), progress=False)

@@ -14,7 +14,8 @@ from __future__ import annotations
 import dataclasses
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any
 
@@ -30,7 +31,7 @@ from compo_offline.networks import build_network
 from compo_offline.tasks import HORIZON
 
 TransitionFn = Callable[[int, np.ndarray, np.ndarray, float, bool, bool, dict[str, Any]], None]
-EpochFn = Callable[[int, dict[str, Any]], None]
+EpochFn = Callable[[int, dict[str, Any]], bool | None]  # True stops training
 
 
 @dataclass
@@ -133,6 +134,30 @@ def _ppo_network_cfg(network_cfg: Any, activation: str) -> DictConfig:
     return merged
 
 
+def build_actor(
+    cfg: PPOConfig | DictConfig, network_cfg: Any, obs_dim: int, action_dim: int
+) -> nn.Module:
+    """The policy mean network: PPO's activations on `network_cfg`, tanh-bounded output."""
+    net_cfg = _ppo_network_cfg(network_cfg, cfg.activation)
+    return build_network(net_cfg, action_dim, obs_dim=obs_dim, output_activation="tanh")
+
+
+def fixed_log_std(cfg: PPOConfig | DictConfig, action_dim: int) -> torch.Tensor:
+    """The fixed log-std: `log_std_init` for the arm joints, `gripper_log_std` for the last dim."""
+    log_std = torch.full((action_dim,), float(cfg.log_std_init))
+    log_std[-1] = float(cfg.gripper_log_std)
+    return log_std
+
+
+def sample_actions(
+    actor: nn.Module, log_std: torch.Tensor, obs: torch.Tensor, generator: torch.Generator
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Gaussian samples around the actor's mean (noise drawn on the CPU) and its mean."""
+    mean = actor(obs)
+    noise = torch.randn(mean.shape, generator=generator).to(mean.device)
+    return mean + torch.exp(log_std) * noise, mean
+
+
 class MultiTaskPPO:
     """One tanh-bounded Gaussian actor with a fixed log-std and one critic for all tasks."""
 
@@ -150,14 +175,10 @@ class MultiTaskPPO:
         net_cfg = _ppo_network_cfg(network_cfg, cfg.activation)
         with torch.random.fork_rng(devices=[]):  # seeded init without touching the global RNG
             torch.manual_seed(seed)
-            self.actor: nn.Module = build_network(
-                net_cfg, action_dim, obs_dim=obs_dim, output_activation="tanh"
-            ).to(self.device)
+            self.actor = build_actor(cfg, network_cfg, obs_dim, action_dim).to(self.device)
             self.critic: nn.Module = build_network(net_cfg, 1, obs_dim=obs_dim).to(self.device)
-        # A plain tensor, not a parameter: the std is fixed; the last action dim is the gripper.
-        log_std = torch.full((action_dim,), float(cfg.log_std_init))
-        log_std[-1] = float(cfg.gripper_log_std)
-        self.log_std = log_std.to(self.device)
+        # A plain tensor, not a parameter: the std is fixed.
+        self.log_std = fixed_log_std(cfg, action_dim).to(self.device)
         self.pi_optimizer = torch.optim.Adam(self.actor.parameters(), lr=cfg.pi_lr)
         self.v_optimizer = torch.optim.Adam(self.critic.parameters(), lr=cfg.vf_lr)
         self.generator = torch.Generator().manual_seed(seed)  # CPU: same samples on any device
@@ -173,9 +194,7 @@ class MultiTaskPPO:
     ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32], npt.NDArray[np.float32]]:
         """Sampled (unclipped) actions, their log-probabilities and V(obs) for a batch."""
         x = self._obs(obs)
-        mean = self.actor(x)
-        noise = torch.randn(mean.shape, generator=self.generator).to(self.device)
-        action = mean + torch.exp(self.log_std) * noise
+        action, mean = sample_actions(self.actor, self.log_std, x, self.generator)
         log_prob = gaussian_log_prob(mean, self.log_std, action)
         value = self.critic(x).squeeze(-1)
         return action.cpu().numpy(), log_prob.cpu().numpy(), value.cpu().numpy()
@@ -287,6 +306,27 @@ def _episode_stats(episodes: list[tuple[float, int, bool]]) -> dict[str, float]:
     }
 
 
+@contextmanager
+def torch_threads(count: int) -> Iterator[None]:
+    """Run the block with `count` torch CPU threads.
+
+    While env worker processes step, extra torch threads only spin and take their cores: on 2
+    cores 500 steps of 2 envs took 30 s with torch's 2 threads and 3.8 s with 1.
+    """
+    before = torch.get_num_threads()
+    torch.set_num_threads(count)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
+def steps_per_task(cfg: PPOConfig | DictConfig, num_tasks: int, minimum: int = HORIZON) -> int:
+    """Each task's steps per epoch: its share of `steps_per_epoch` (never more than `steps`
+    in all), at least `minimum` (one full episode)."""
+    return max(min(cfg.steps_per_epoch, cfg.steps) // num_tasks, minimum)
+
+
 def train_ppo(
     pool: VectorEnv,
     agent: MultiTaskPPO,
@@ -302,14 +342,15 @@ def train_ppo(
 ) -> list[dict[str, Any]]:
     """Run PPO on `pool` (one env per task) and return each epoch's stats.
 
-    Each epoch every task collects max(steps_per_epoch // n_tasks, min_steps_per_task) steps.
+    Each epoch every task collects `steps_per_task(cfg, n_tasks, min_steps_per_task)` steps.
     `epochs` wins over `total_steps`, which defaults to `cfg.steps` (all tasks together).
     Episodes run on across epoch cuts (bootstrapped there), so recorded episodes stay whole.
     `on_transition(task_index, obs, executed_action, reward, terminated, truncated, info)` sees
-    every transition; `on_epoch(epoch, stats)` gets per-task stats of the finished episodes.
+    every transition; `on_epoch(epoch, stats)` gets per-task stats of the finished episodes and
+    stops training by returning True.
     """
     n = pool.num_envs
-    per_task = max(cfg.steps_per_epoch // n, min_steps_per_task)
+    per_task = steps_per_task(cfg, n, min_steps_per_task)
     if epochs is None:
         epochs = max(1, (cfg.steps if total_steps is None else total_steps) // (per_task * n))
     obs, _ = pool.reset(seed=seed)
@@ -326,36 +367,37 @@ def train_ppo(
         next_val, boundary = np.zeros((per_task, n)), np.zeros((per_task, n), dtype=bool)
         truncated_rows: list[tuple[int, int, np.ndarray]] = []
         finished: list[list[tuple[float, int, bool]]] = [[] for _ in range(n)]
-        for t in range(per_task):
-            action, log_prob, value = agent.explore(obs)
-            executed = np.clip(action, -1.0, 1.0)
-            next_obs, rewards, terminated, truncated, infos = pool.step(executed)
-            for buf, row in zip(bufs, (obs, action, log_prob, value, rewards), strict=True):
-                buf[t] = row
-            for i in range(n):
-                done = bool(terminated[i] or truncated[i])
-                if on_transition is not None:
-                    on_transition(
-                        i,
-                        obs[i],
-                        executed[i],
-                        float(rewards[i]),
-                        bool(terminated[i]),
-                        bool(truncated[i]),
-                        infos[i],
-                    )
-                ep_return[i] += rewards[i]
-                ep_length[i] += 1
-                ep_success[i] |= bool(_step_info(infos[i], done).get("success", False))
-                if done:
-                    boundary[t, i] = True
-                    if not terminated[i]:  # a time limit: the episode would have gone on
-                        truncated_rows.append((t, i, infos[i]["final_observation"]))
-                    finished[i].append(
-                        (float(ep_return[i]), int(ep_length[i]), bool(ep_success[i]))
-                    )
-                    ep_return[i], ep_length[i], ep_success[i] = 0.0, 0, False
-            obs = next_obs
+        with torch_threads(1):  # the env workers need the cores while they step
+            for t in range(per_task):
+                action, log_prob, value = agent.explore(obs)
+                executed = np.clip(action, -1.0, 1.0)
+                next_obs, rewards, terminated, truncated, infos = pool.step(executed)
+                for buf, row in zip(bufs, (obs, action, log_prob, value, rewards), strict=True):
+                    buf[t] = row
+                for i in range(n):
+                    done = bool(terminated[i] or truncated[i])
+                    if on_transition is not None:
+                        on_transition(
+                            i,
+                            obs[i],
+                            executed[i],
+                            float(rewards[i]),
+                            bool(terminated[i]),
+                            bool(truncated[i]),
+                            infos[i],
+                        )
+                    ep_return[i] += rewards[i]
+                    ep_length[i] += 1
+                    ep_success[i] |= bool(_step_info(infos[i], done).get("success", False))
+                    if done:
+                        boundary[t, i] = True
+                        if not terminated[i]:  # a time limit: the episode would have gone on
+                            truncated_rows.append((t, i, infos[i]["final_observation"]))
+                        finished[i].append(
+                            (float(ep_return[i]), int(ep_length[i]), bool(ep_success[i]))
+                        )
+                        ep_return[i], ep_length[i], ep_success[i] = 0.0, 0, False
+                obs = next_obs
         steps += per_task * n
         # V(s_{t+1}) inside episodes; overridden at truncations and the cut, 0 at terminations.
         next_val[:-1] = val_buf[1:]
@@ -389,8 +431,7 @@ def train_ppo(
             **losses,
         }
         history.append(stats)
-        if on_epoch is not None:
-            on_epoch(epoch, stats)
+        stop = on_epoch is not None and on_epoch(epoch, stats)
         if progress:
             done_eps = [t for t in tasks if t["episodes"]]
             mean_ret = np.mean([t["mean_return"] for t in done_eps]) if done_eps else float("nan")
@@ -402,4 +443,6 @@ def train_ppo(
                 file=sys.stderr,
                 flush=True,
             )
+        if stop:
+            break
     return history

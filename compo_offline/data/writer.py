@@ -213,6 +213,23 @@ class DatasetWriter:
         self.episodes += 1
         self._commit(self.rows, self.episodes)
 
+    def truncate(self, rows: int, episodes: int) -> None:
+        """Go back to an earlier commit: keep the first `episodes` episodes, `rows` rows.
+
+        For a collector that checkpoints its own state: rows written after its last checkpoint
+        are dropped on resume, so that they are not recorded twice.
+        """
+        if not (0 <= rows <= self.rows and 0 <= episodes <= self.episodes):
+            raise ValueError(
+                f"cannot truncate {self.path} to {rows} rows / {episodes} episodes: "
+                f"it holds {self.rows} / {self.episodes}"
+            )
+        for key, f in self._files.items():
+            f.flush()
+            os.truncate(self._raw(key), rows * _row_bytes(key))
+        self.rows, self.episodes = rows, episodes
+        self._commit(rows, episodes)
+
     def _read_raw(self, key: str, start: int, stop: int) -> np.ndarray:
         shape = row_shape(key)
         count = (stop - start) * int(np.prod(shape, dtype=np.int64))

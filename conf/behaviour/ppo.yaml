@@ -1,5 +1,8 @@
 # Multi-task PPO with the compositional actor-critic (CompoSuite-spinningup settings), the
 # behaviour agent of the expert, medium and medium-replay datasets.
+defaults:
+  - /network@network: compositional  # PPO swaps in tanh and PyTorch's default init
+
 kind: ppo
 steps: 10000000       # environment steps over all tasks (625 epochs of 16,000)
 steps_per_epoch: 16000
@@ -17,4 +20,7 @@ gripper_log_std: -0.5
 success_targets:      # per-task success at which a snapshot is saved for each dataset
   medium: 0.3
   expert: 0.9
-checkpoint: null      # collect from this agent instead of training one
+success_window: 10    # a task's success rate: over its last this many training episodes
+record_replay: true   # keep every transition of a task until it reaches the medium target
+stop_when_reached: true  # stop training once every task reached every target
+checkpoint: null      # collect from this PPO run directory (or snapshot file) instead of training

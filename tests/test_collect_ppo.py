@@ -1,0 +1,180 @@
+"""expert / medium / medium-replay from one tiny PPO run: snapshots, manifests, replay, resume."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from compo_offline.behaviour.ppo_run import (
+    PROGRESS,
+    BehaviourRunError,
+    PPORun,
+    ppo_run_dir,
+    replay_file,
+    task_set_label,
+)
+from compo_offline.collect import resolve_tasks, run_collect
+from compo_offline.config import compose
+from compo_offline.data import verify_path
+from compo_offline.data.subsample import subsample_episodes
+from compo_offline.tasks import Task, all_tasks
+
+PUSH = "Jaco_Box_None_Push"  # terminates when the object is lifted
+PICK = "IIWA_Box_None_PickPlace"  # never terminates: every episode is 50 steps
+# 3 epochs of 100 steps per task (two 50-step episodes each); medium is reached as soon as the
+# 2-episode window is full (after epoch 0), expert never.
+TINY = ["env.horizon=50", "behaviour.steps=300", "behaviour.steps_per_epoch=100",
+        "behaviour.train_pi_iters=3", "behaviour.train_v_iters=3", "behaviour.success_window=2",
+        "behaviour.success_targets.medium=0.0", "behaviour.success_targets.expert=1.1",
+        "transitions_per_task=130"]  # fmt: skip
+
+
+def config(tmp: Path, dataset: str, *extra: str, task: str = PUSH, data: str = "data"):
+    return compose(
+        "collect",
+        [f"dataset={dataset}", f"data.root={tmp / data}", f"paths.runs={tmp / 'runs'}",
+         f"tasks=[{task}]", *TINY, *extra],
+    )  # fmt: skip
+
+
+def meta(path: Path) -> dict:
+    return json.loads((path.parent / "meta.json").read_text())
+
+
+def episode_ends(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    with h5py.File(path) as f:
+        terminals, timeouts = f["terminals"][:].astype(bool), f["timeouts"][:].astype(bool)
+    return np.flatnonzero(terminals | timeouts), terminals, timeouts
+
+
+@pytest.mark.sim
+def test_one_ppo_run_serves_expert_medium_and_medium_replay(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    (expert,) = run_collect(config(tmp_path, "expert"), progress=False)
+    assert "never reached expert success 110%" in capsys.readouterr().err
+    report = verify_path(expert, expect_rows=130)
+    assert not report.errors and not report.warnings, report
+    ends, terminals, timeouts = episode_ends(expert)
+    assert ends[-1] == 129 and timeouts[-1]  # the budget cut
+    lengths = np.diff(np.concatenate(([-1], ends)))
+    assert all(n == 50 for n, t in zip(lengths[:-1], terminals[ends[:-1]], strict=True) if not t)
+    manifest = meta(expert)["policy"]
+    assert manifest["threshold_reached"] is False and manifest["target_success"] == 1.1
+    assert "clipped to [-1, 1]" in manifest["actions"]
+
+    run = ppo_run_dir(config(tmp_path, "expert"), [Task.parse(PUSH)])
+    checkpoint = (run / "checkpoint.pt").stat().st_mtime_ns
+    (medium,) = run_collect(config(tmp_path, "medium"), progress=False)
+    assert (run / "checkpoint.pt").stat().st_mtime_ns == checkpoint  # the run was reused
+    manifest = meta(medium)["policy"]
+    assert manifest["threshold_reached"] is True and manifest["epoch"] == 0
+    assert Path(manifest["snapshot"]).name == "epoch_000000.pt"
+    assert verify_path(medium, expect_rows=130).errors == []
+
+    # medium-replay: the run's rows until medium was reached (epoch 0: 100 rows), all kept
+    progress = json.loads((run / PROGRESS).read_text())["tasks"][PUSH]
+    assert progress["targets"]["medium"]["epoch"] == 0 and progress["replay"]["rows"] == 100
+    (replay,) = run_collect(config(tmp_path, "medium-replay"), progress=False)
+    with h5py.File(replay) as f, h5py.File(replay_file(run, Task.parse(PUSH))) as source:
+        assert len(f["rewards"]) == 100
+        np.testing.assert_array_equal(f["observations"][:], source["observations"][:])
+    assert meta(replay)["policy"]["subsampled"] is False
+    # a smaller budget subsamples whole trajectories and cuts the last one with a timeout
+    (cut,) = run_collect(
+        config(tmp_path, "medium-replay", "transitions_per_task=70", data="data70"),
+        progress=False,
+    )
+    assert verify_path(cut, expect_rows=70).errors == []
+    ends, terminals, timeouts = episode_ends(cut)
+    assert ends[-1] == 69 and timeouts[-1] and not terminals[-1]
+    assert meta(cut)["policy"]["subsampled"] is True and meta(cut)["policy"]["rows_seen"] == 100
+
+
+@pytest.mark.sim
+def test_an_interrupted_ppo_run_resumes_without_duplicate_replay_rows(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    cfg = config(tmp_path, "medium", "behaviour.success_targets.medium=1.1", task=PICK)
+    tasks = resolve_tasks(cfg.tasks)
+    save = PPORun._save
+    calls = {"n": 0}
+
+    def save_then_die(self: PPORun, agent: object) -> None:
+        calls["n"] += 1
+        if calls["n"] == 2:  # the replay of epoch 1 is on disk, its checkpoint is not
+            raise KeyboardInterrupt
+        save(self, agent)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(PPORun, "_save", save_then_die)
+    with pytest.raises(KeyboardInterrupt):
+        PPORun(cfg, tasks).train(progress=False)
+    monkeypatch.setattr(PPORun, "_save", save)
+    run = PPORun(cfg, tasks)
+    run.train(progress=False)
+    assert run.epochs_done == 3 and run.finished
+    with h5py.File(replay_file(run.dir, tasks[0])) as f:
+        observations = f["observations"][:]
+        timeouts = f["timeouts"][:].astype(bool)
+    # 3 epochs × two 50-step episodes, each recorded once
+    assert len(observations) == 300 and np.flatnonzero(timeouts).tolist() == list(
+        range(49, 300, 50)
+    )
+    starts = observations[::50]
+    assert len(np.unique(starts, axis=0)) == 6
+    rows = json.loads((run.dir / PROGRESS).read_text())["tasks"][PICK]["replay"]["rows"]
+    assert rows == 300
+
+
+@pytest.mark.sim
+def test_collecting_from_a_given_agent_and_refusals(tmp_path: Path) -> None:
+    run_collect(config(tmp_path, "expert"), progress=False)
+    run = ppo_run_dir(config(tmp_path, "expert"), [Task.parse(PUSH)])
+    other = tmp_path / "elsewhere"
+    (path,) = run_collect(
+        config(tmp_path, "expert", f"behaviour.checkpoint={run}", f"paths.runs={other}", data="b"),
+        progress=False,
+    )
+    assert not other.exists()  # nothing trained
+    assert meta(path)["policy"]["snapshot"] == str(run / "snapshots" / "epoch_000002.pt")
+    snapshot = run / "snapshots" / "epoch_000000.pt"
+    (path,) = run_collect(
+        config(tmp_path, "medium", f"behaviour.checkpoint={snapshot}", data="c"), progress=False
+    )
+    assert meta(path)["policy"]["threshold_reached"] is None
+    with pytest.raises(BehaviourRunError, match="other settings .*behaviour.gamma"):
+        run_collect(config(tmp_path, "expert", "behaviour.gamma=0.5", data="d"), progress=False)
+    with pytest.raises(BehaviourRunError, match="not trained on IIWA_Box_None_Push"):
+        run_collect(
+            config(tmp_path, "expert", f"behaviour.checkpoint={run}", task=PICK.replace(
+                "PickPlace", "Push"), data="e"),
+            progress=False,
+        )  # fmt: skip
+
+
+def test_subsampling_keeps_whole_trajectories_and_exactly_the_budget() -> None:
+    lengths = np.array([5, 3, 7, 2, 6])
+    for seed in range(20):
+        picks = subsample_episodes(lengths, 12, np.random.default_rng(seed))
+        indices = [i for i, _ in picks]
+        assert len(set(indices)) == len(indices)
+        assert sum(keep for _, keep in picks) == 12
+        assert all(keep == lengths[i] for i, keep in picks[:-1])  # only the last one is cut
+        assert 0 < picks[-1][1] <= lengths[picks[-1][0]]
+    assert subsample_episodes(lengths, 23, np.random.default_rng(0)) == [
+        (0, 5), (1, 3), (2, 7), (3, 2), (4, 6)
+    ]  # fmt: skip
+    # uniform over trajectories: each is drawn first about equally often
+    firsts = [subsample_episodes(lengths, 1, np.random.default_rng(s))[0][0] for s in range(2000)]
+    assert np.allclose(np.bincount(firsts) / 2000, 0.2, atol=0.03)
+
+
+def test_task_set_labels_do_not_depend_on_order() -> None:
+    tasks = [Task.parse(PUSH), Task.parse(PICK)]
+    assert task_set_label(tasks) == task_set_label(tasks[::-1])
+    assert task_set_label(tasks).startswith("2tasks-")
+    assert task_set_label(all_tasks()) == "all"
