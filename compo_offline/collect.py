@@ -105,6 +105,15 @@ def resolve_tasks(spec: Any) -> list[Task]:
     return list(dict.fromkeys(tasks))
 
 
+def shard_tasks(tasks: list[Task], shard: int, shards: int) -> list[Task]:
+    """Every `shards`-th task from `shard` on: the share of one job of a per-task sweep."""
+    if shards < 1 or not 0 <= shard < shards:
+        raise CollectionError(
+            f"shard={shard} shards={shards}: need shards >= 1, 0 <= shard < shards"
+        )
+    return tasks[shard::shards]
+
+
 def check_free_disk(root: Path, rows: int) -> None:
     """Stop before writing when the projected size (~0.4 GB per 1M rows) does not fit."""
     root.mkdir(parents=True, exist_ok=True)
@@ -332,7 +341,12 @@ def run_collect(cfg: Any, *, progress: bool = True) -> list[Path]:
         raise CollectionError(
             "behaviour.checkpoint is not supported for warmstart: SAC data is its own training"
         )
-    tasks = resolve_tasks(cfg.tasks)
+    tasks = shard_tasks(resolve_tasks(cfg.tasks), int(cfg.shard), int(cfg.shards))
+    if cfg.shards > 1 and dataset != "warmstart" and cfg.behaviour.checkpoint is None:
+        raise CollectionError(
+            f"shards={cfg.shards} for dataset={dataset} needs behaviour.checkpoint=<PPO run>: "
+            "the multi-task PPO run trains as one job; shard the collection from it"
+        )
     root = Path(cfg.data.root)
     files = {t: task_dir(root, cfg.dataset.folder, t) / "data.hdf5" for t in tasks}
     todo = [t for t in tasks if not files[t].exists()]

@@ -177,6 +177,8 @@ class CollectConfig(SharedConfig):
     tasks: Any = "all"  # all, a list of task names, or a split file (every task it lists)
     transitions_per_task: int = 1_000_000
     workers: int = 1  # processes collecting different tasks at once
+    shards: int = 1  # split the task list into this many jobs (sweeps) ...
+    shard: int = 0  # ... and collect every shards-th task from this one
 
 
 @dataclass

@@ -8,3 +8,5 @@ defaults:
 tasks: all                      # all | [IIWA_Box_None_Push, ...] | a split file (all its tasks)
 transitions_per_task: 1000000   # rows per task
 workers: 1                      # processes collecting different tasks at once
+shards: 1                       # per-task sweeps: `-m shards=8 shard=range(0,8)`, one job each,
+shard: 0                        # collecting every shards-th task from this one

@@ -8,7 +8,7 @@ import h5py
 import numpy as np
 import pytest
 
-from compo_offline.collect import CollectionError, resolve_tasks, run_collect
+from compo_offline.collect import CollectionError, resolve_tasks, run_collect, shard_tasks
 from compo_offline.config import compose
 from compo_offline.data import DatasetWriter, verify_path
 from compo_offline.tasks import Task, all_tasks
@@ -73,3 +73,14 @@ def test_task_lists_and_refusals(tmp_path: Path) -> None:
         run_collect(compose("collect", ["dataset=random"]), progress=False)
     with pytest.raises(CollectionError, match="not enough free disk"):
         run_collect(config(tmp_path, "transitions_per_task=100000000000"), progress=False)
+
+
+def test_shards_split_the_task_list_into_disjoint_jobs() -> None:
+    tasks = all_tasks()[:10]
+    shares = [shard_tasks(tasks, i, 3) for i in range(3)]
+    assert sorted(t for share in shares for t in share) == sorted(tasks)
+    assert shares[0] == tasks[0::3]
+    with pytest.raises(CollectionError, match="0 <= shard < shards"):
+        shard_tasks(tasks, 3, 3)
+    with pytest.raises(CollectionError, match="needs behaviour.checkpoint"):
+        run_collect(compose("collect", ["dataset=expert", "shards=2"]), progress=False)

@@ -1,0 +1,181 @@
+"""Behaviour data at CompoSuite scale: a 4-task PPO learning curve and collection throughput.
+
+curve: multi-task PPO (the compositional actor-critic, `conf/behaviour/ppo.yaml` settings) on
+Panda_Box_None_{PickPlace,Push,Shelf,Trashcan} for ~200k env steps, through `PPORun` exactly as
+`compo collect` runs it. Anchor: the per-task mean dense return of uniform random actions over
+the same 500-step episodes. Writes a PNG of per-task return per epoch with the random level.
+
+throughput: `compo collect --dataset expert` collection from one snapshot (stochastic actions,
+writer with fsync per episode) in env steps/s with workers=1 and workers=2 over 4 tasks, next to
+the bare env.step rate of the same tasks in one process (the anchor).
+
+    .venv/bin/python scripts/bench_collect.py curve --steps 200000 --png docs/ppo_4task_curve.png
+    .venv/bin/python scripts/bench_collect.py throughput --rows 5000
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import datetime
+import json
+import platform
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from compo_offline.collect import run_collect
+from compo_offline.config import compose
+from compo_offline.envs import make
+from compo_offline.tasks import Task
+
+TASKS = [f"Panda_Box_None_{objective}" for objective in ("PickPlace", "Push", "Shelf", "Trashcan")]
+
+
+def random_returns(episodes: int, seed: int = 0) -> dict[str, float]:
+    """Mean 500-step return per task under uniform random actions."""
+    out = {}
+    for name in TASKS:
+        env = make(Task.parse(name))
+        env.action_space.seed(seed)
+        totals = []
+        for k in range(episodes):
+            env.reset(seed=seed + k)
+            total, done = 0.0, False
+            while not done:
+                _, reward, terminated, truncated, _ = env.step(env.action_space.sample())
+                total += float(reward)
+                done = terminated or truncated
+            totals.append(total)
+        out[name] = float(np.mean(totals))
+        env.close()
+    return out
+
+
+def per_task_returns(run: Path, epochs: int) -> dict[str, list[float]]:
+    """Each task's mean training-episode return per epoch, read from its replay file."""
+    import h5py
+
+    from compo_offline.behaviour.ppo_run import replay_file
+
+    out: dict[str, list[float]] = {}
+    for name in TASKS:
+        with h5py.File(replay_file(run, Task.parse(name))) as f:
+            rewards = f["rewards"][:]
+            ends = np.flatnonzero(f["terminals"][:].astype(bool) | f["timeouts"][:].astype(bool))
+        starts = np.concatenate(([0], ends[:-1] + 1))
+        returns = [float(rewards[a : b + 1].sum()) for a, b in zip(starts, ends, strict=True)]
+        per_epoch = max(1, len(returns) // epochs)
+        out[name] = [
+            float(np.mean(returns[i : i + per_epoch])) for i in range(0, len(returns), per_epoch)
+        ]
+    return out
+
+
+def curve(args: argparse.Namespace) -> None:
+    from compo_offline.behaviour.ppo_run import PPORun
+
+    root = Path(tempfile.mkdtemp(prefix="bench-ppo-"))
+    cfg = compose(
+        "collect",
+        [
+            "dataset=expert",
+            f"tasks=[{','.join(TASKS)}]",
+            f"paths.runs={root}",
+            f"behaviour.steps={args.steps}",
+            "behaviour.success_targets.medium=2.0",  # unreachable: the replay keeps every episode
+            f"workers={args.workers}",
+            f"seed={args.seed}",
+        ],
+    )
+    start = time.perf_counter()
+    run = PPORun(cfg, [Task.parse(t) for t in TASKS])
+    run.train(progress=True)
+    seconds = time.perf_counter() - start
+    with (run.dir / "metrics.csv").open() as f:
+        metrics = list(csv.DictReader(f))
+    returns = per_task_returns(run.dir, len(metrics))
+    baseline = random_returns(args.random_episodes)
+    print(f"# {datetime.date.today()} {platform.processor() or platform.machine()}, "
+          f"{args.steps} steps, {len(metrics)} epochs, {seconds:.0f} s")  # fmt: skip
+    print("| task | random | PPO first epoch | PPO last 3 epochs | ratio to random |")
+    print("|---|---|---|---|---|")
+    for name in TASKS:
+        first, last = returns[name][0], float(np.mean(returns[name][-3:]))
+        print(f"| {name} | {baseline[name]:.2f} | {first:.2f} | {last:.2f} | "
+              f"{last / baseline[name]:.2f}x |")  # fmt: skip
+    print(json.dumps({"returns": returns, "random": baseline}))
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for i, name in enumerate(TASKS):
+        steps = np.arange(1, len(returns[name]) + 1) * args.steps / len(returns[name])
+        ax.plot(steps, returns[name], color=f"C{i}", label=name.split("_")[-1])
+        ax.axhline(baseline[name], color=f"C{i}", linestyle=":", linewidth=1)
+    ax.set_xlabel("env steps (all 4 tasks)")
+    ax.set_ylabel("mean episode return (dense)")
+    ax.set_title("Multi-task PPO, Panda / Box / None; dotted: uniform random actions")
+    ax.legend()
+    fig.tight_layout()
+    Path(args.png).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(args.png, dpi=100)
+    print(f"wrote {args.png}")
+
+
+def throughput(args: argparse.Namespace) -> None:
+    root = Path(tempfile.mkdtemp(prefix="bench-collect-"))
+    base = [f"tasks=[{','.join(TASKS)}]", f"paths.runs={root / 'runs'}", "behaviour.steps=2000",
+            "behaviour.train_pi_iters=1", "behaviour.train_v_iters=1"]  # fmt: skip
+    # a PPO run to collect from (its quality does not matter for the rate)
+    run_collect(compose("collect", ["dataset=medium", f"data.root={root / 'warm'}", *base,
+                                    "transitions_per_task=1"]), progress=False)  # fmt: skip
+    env = make(Task.parse(TASKS[0]))
+    env.reset(seed=0)
+    env.step(env.action_space.sample())  # numba compile outside the timing
+    start = time.perf_counter()
+    steps = 0
+    for name in TASKS:
+        env = make(Task.parse(name))
+        env.reset(seed=0)
+        for _ in range(args.rows):
+            _, _, terminated, truncated, _ = env.step(env.action_space.sample())
+            steps += 1
+            if terminated or truncated:
+                env.reset()
+    anchor = steps / (time.perf_counter() - start)
+    print(f"# {datetime.date.today()} {platform.processor() or platform.machine()}, "
+          f"{len(TASKS)} tasks x {args.rows} rows")  # fmt: skip
+    print("| what | env steps/s | ratio to bare env.step |")
+    print("|---|---|---|")
+    print(f"| bare env.step, one process (anchor) | {anchor:.0f} | 1.00x |")
+    for workers in (1, 2):
+        overrides = ["dataset=expert", f"data.root={root / f'w{workers}'}", *base,
+                     f"transitions_per_task={args.rows}", f"workers={workers}"]  # fmt: skip
+        start = time.perf_counter()
+        run_collect(compose("collect", overrides), progress=False)
+        rate = len(TASKS) * args.rows / (time.perf_counter() - start)
+        print(f"| collect expert, workers={workers} | {rate:.0f} | {rate / anchor:.2f}x |")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="bench", required=True)
+    c = sub.add_parser("curve")
+    c.add_argument("--steps", type=int, default=200_000)
+    c.add_argument("--workers", type=int, default=2)
+    c.add_argument("--seed", type=int, default=0)
+    c.add_argument("--random-episodes", type=int, default=10)
+    c.add_argument("--png", default="docs/ppo_4task_curve.png")
+    t = sub.add_parser("throughput")
+    t.add_argument("--rows", type=int, default=5000)
+    args = parser.parse_args()
+    {"curve": curve, "throughput": throughput}[args.bench](args)
+
+
+if __name__ == "__main__":
+    main()
