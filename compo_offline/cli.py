@@ -30,7 +30,12 @@ Overrides = Annotated[
     ),
 ]
 Multirun = Annotated[
-    bool, typer.Option("--multirun", "-m", help="Sweep over comma-separated override values.")
+    bool,
+    typer.Option(
+        "--multirun",
+        "-m",
+        help="Sweep with Hydra: a,b lists, range(), glob(); hydra/launcher= runs the jobs.",
+    ),
 ]
 DatasetOpt = Annotated[
     str | None, typer.Option("--dataset", help="Same as dataset=...", show_default=False)
@@ -80,9 +85,22 @@ def merge_shorthands(overrides: list[str] | None, **options: object) -> list[str
     return merged
 
 
-def _no_multirun(multirun: bool) -> None:
+def _no_multirun(multirun: bool, command: str) -> None:
     if multirun:
-        raise UserError("--multirun: sweeps are not implemented yet; run one job per command")
+        raise UserError(f"--multirun: sweeps apply to collect, train and eval, not {command}")
+
+
+def _sweep(command: str, overrides: list[str], *, resume: bool = False) -> None:
+    """Run a Hydra sweep of `command`; name each failed job and exit 1 if any failed."""
+    from compo_offline.sweep import run_sweep
+
+    result = run_sweep(command, overrides, resume=resume)
+    for line in result.failure_lines():
+        typer.echo(line, err=True)
+    ok = len(result.jobs) - len(result.failed)
+    typer.echo(f"{ok} of {len(result.jobs)} jobs ok; index: {result.index}")
+    if result.failed:
+        raise typer.Exit(1)
 
 
 @app.command()
@@ -106,7 +124,7 @@ def split(
     """
     from compo_offline.splits import SplitError, check_split_file
 
-    _no_multirun(multirun)
+    _no_multirun(multirun, "split")
     if check:
         if not overrides:
             raise UserError("--check needs one or more split files: compo split --check FILE...")
@@ -130,37 +148,6 @@ def split(
         typer.echo(str(written))
 
 
-def _not_implemented(command: str) -> None:
-    typer.echo(f"compo {command}: not implemented yet", err=True)
-    raise typer.Exit(1)
-
-
-def _config_command(name: str, summary: str) -> None:
-    """Register a config-driven command whose run function does not exist yet."""
-
-    @_user_errors
-    def command(
-        overrides: Overrides = None,
-        dataset: DatasetOpt = None,
-        sampling: SamplingOpt = None,
-        element: ElementOpt = None,
-        seed: SeedOpt = None,
-        algo: AlgoOpt = None,
-        multirun: Multirun = False,
-    ) -> None:
-        from compo_offline.config import compose
-
-        _no_multirun(multirun)
-        args = merge_shorthands(
-            overrides, dataset=dataset, sampling=sampling, element=element, seed=seed, algo=algo
-        )
-        compose(name, args)  # bad overrides still get their one-line error
-        _not_implemented(name)
-
-    command.__doc__ = summary
-    app.command(name)(command)
-
-
 @app.command()
 @_user_errors
 def collect(
@@ -169,14 +156,15 @@ def collect(
     seed: SeedOpt = None,
     multirun: Multirun = False,
 ) -> None:
-    """Collect an offline dataset with behaviour agents (warmstart so far: per-task SAC)."""
+    """Collect expert, medium, medium-replay (multi-task PPO) or warmstart (per-task SAC) data."""
     from compo_offline.collect import run_collect
     from compo_offline.config import compose
 
-    _no_multirun(multirun)
-    for path in run_collect(
-        compose("collect", merge_shorthands(overrides, dataset=dataset, seed=seed))
-    ):
+    args = merge_shorthands(overrides, dataset=dataset, seed=seed)
+    if multirun:
+        _sweep("collect", args)
+        return
+    for path in run_collect(compose("collect", args)):
         typer.echo(str(path))
 
 
@@ -195,13 +183,15 @@ def train(
     multirun: Multirun = False,
 ) -> None:
     """Train an offline agent (bc, iql, cp_bc, cp_iql) on the train tasks of a split."""
-    from compo_offline.config import compose
-    from compo_offline.train import run_train
-
-    _no_multirun(multirun)
     args = merge_shorthands(
         overrides, dataset=dataset, sampling=sampling, element=element, seed=seed, algo=algo
     )
+    if multirun:
+        _sweep("train", args, resume=resume)
+        return
+    from compo_offline.config import compose
+    from compo_offline.train import run_train
+
     result = run_train(compose("train", args), resume=resume)
     losses = ", ".join(f"{k} {v:.4g}" for k, v in result.final_losses.items())
     typer.echo(
@@ -209,10 +199,78 @@ def train(
     )
 
 
-_config_command(
-    "eval", "Evaluate a trained agent online on train and zero-shot tasks (not implemented yet)."
-)
-_config_command("report", "Write paper-style result tables and plots (not implemented yet).")
+@app.command("eval")
+@_user_errors
+def evaluate(
+    args: Annotated[
+        list[str] | None,
+        typer.Argument(
+            metavar="[RUN_DIR] [OVERRIDES]...",
+            help="A finished run (or run=..., or the train overrides naming it) and overrides, "
+            "e.g. eval.episodes=10 eval.video=true.",
+            show_default=False,
+        ),
+    ] = None,
+    dataset: DatasetOpt = None,
+    sampling: SamplingOpt = None,
+    element: ElementOpt = None,
+    seed: SeedOpt = None,
+    algo: AlgoOpt = None,
+    multirun: Multirun = False,
+) -> None:
+    """Evaluate a trained agent online on its train and zero-shot tasks (writes RUN_DIR/eval/)."""
+    overrides = [a for a in args or [] if "=" in a or a.startswith("~")]
+    folders = [a for a in args or [] if a not in overrides]
+    if len(folders) > 1:
+        raise UserError(f"one RUN_DIR at most, got {', '.join(folders)}; overrides are key=value")
+    merged = merge_shorthands(overrides, run=folders[0] if folders else None, dataset=dataset,
+                              sampling=sampling, element=element, seed=seed, algo=algo)  # fmt: skip
+    if multirun:
+        _sweep("eval", merged)
+        return
+    from compo_offline.config import compose
+    from compo_offline.evaluate import run_eval
+
+    result = run_eval(compose("eval", merged))
+    for group, stats in result.summary["groups"].items():
+        typer.echo(
+            f"{group}: {stats['tasks']} tasks, {stats['episodes']} episodes, "
+            f"mean return {stats['return']:.4g}, mean success {stats['success']:.3f}"
+        )
+    for path in (result.episodes_csv, result.summary_json, *result.videos):
+        typer.echo(str(path))
+
+
+@app.command()
+@_user_errors
+def report(
+    args: Annotated[
+        list[str] | None,
+        typer.Argument(
+            metavar="[RUNS_DIR] [OVERRIDES]...",
+            help="The run tree (default: paths.runs) and overrides, e.g. out=tables.",
+            show_default=False,
+        ),
+    ] = None,
+    multirun: Multirun = False,
+) -> None:
+    """Write paper-style result tables (CSV, Markdown, LaTeX) and a figure of evaluated runs."""
+    from compo_offline.config import compose
+    from compo_offline.report import markdown_table, run_report
+
+    _no_multirun(multirun, "report")
+    overrides = [a for a in args or [] if "=" in a or a.startswith("~")]
+    folders = [a for a in args or [] if a not in overrides]
+    if len(folders) > 1:
+        raise UserError(f"one RUNS_DIR at most, got {', '.join(folders)}; overrides are key=value")
+    result = run_report(
+        compose("report", merge_shorthands(overrides, runs=folders[0] if folders else None))
+    )
+    typer.echo(markdown_table(result.rows))
+    for line in result.missing:
+        typer.echo(line)
+    for path in result.written:
+        typer.echo(str(path))
 
 
 data_app = typer.Typer(
@@ -304,12 +362,11 @@ def data_export(
 @app.command()
 @_user_errors
 def demo(overrides: Overrides = None, seed: SeedOpt = None) -> None:
-    """Run the whole pipeline, small: every stage that exists, saying which were skipped."""
+    """Run the whole pipeline small: split, collect, train, eval, report, in a few minutes."""
     from compo_offline.config import compose
     from compo_offline.demo import run_demo
 
-    for stage in run_demo(compose("demo", merge_shorthands(overrides, seed=seed))):
-        typer.echo(stage.line())
+    run_demo(compose("demo", merge_shorthands(overrides, seed=seed)), echo=typer.echo)
 
 
 @app.command("config")

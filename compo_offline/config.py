@@ -13,7 +13,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any, Final
 
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig, OmegaConf, open_dict
 from omegaconf.errors import ConfigKeyError, OmegaConfBaseException, ValidationError
 
 from compo_offline.errors import UserError
@@ -203,11 +203,30 @@ class TrainConfig(SharedConfig):
 
 
 @dataclass
+class EvalOptions:
+    episodes: int = 1  # episodes per task (the paper: 1; the paper's code: 10)
+    seed: int = 0  # episode k of every task starts from env seed seed + k
+    workers: int = 2  # env processes
+    reset_on_terminate: bool = True  # Push lifted early: reset and go on to env.horizon steps
+    tasks_per_pool: int | None = None  # envs built at once (None: every task; ~35 MB each)
+    video: bool = False  # a GIF of episode 0 per task in eval/videos/
+    video_size: int = 128  # frame width and height in pixels
+    video_every: int = 5  # render every k-th step
+
+
+@dataclass
+class EvalConfig(SharedConfig):
+    run: str | None = None  # run directory (None: the one the overrides name, as in compo train)
+    eval: EvalOptions = field(default_factory=EvalOptions)
+
+
+@dataclass
 class DemoOptions:
     out: str = "runs/demo"  # everything the demo writes goes below this folder
     tasks: list[str] = field(
         default_factory=lambda: ["Panda_Box_None_Push", "Jaco_Plate_GoalWall_Shelf"]
     )
+    test_tasks: list[str] = field(default_factory=lambda: ["Panda_Plate_GoalWall_Push"])
     transitions_per_task: int = 2000
     train_steps: int = 200
     algos: list[str] = field(default_factory=lambda: ["bc", "iql", "cp_bc"])
@@ -218,12 +237,18 @@ class DemoConfig(SharedConfig):
     demo: DemoOptions = field(default_factory=DemoOptions)
 
 
+@dataclass
+class ReportConfig(SharedConfig):
+    runs: str | None = None  # folder of run directories to collect (None: paths.runs)
+    out: str | None = None  # where the tables and the figure go (None: <runs>/report)
+
+
 SCHEMAS: Final[dict[str, type[SharedConfig]]] = {
     "split": SplitConfig,
     "collect": CollectConfig,
     "train": TrainConfig,
-    "eval": SharedConfig,
-    "report": SharedConfig,
+    "eval": EvalConfig,
+    "report": ReportConfig,
     "demo": DemoConfig,
 }
 
@@ -244,7 +269,15 @@ def compose(command: str, overrides: Sequence[str] = ()) -> DictConfig:
     """Compose, type-check and validate the config of `command` with Hydra `overrides`."""
     if command not in COMMANDS:
         raise ConfigError(f"no config for command {command!r}; valid: {', '.join(COMMANDS)}")
-    raw = _hydra_compose(command, list(overrides))
+    return typed_config(command, _hydra_compose(command, list(overrides)))
+
+
+def typed_config(command: str, raw: DictConfig) -> DictConfig:
+    """Type-check and validate a config Hydra composed for `command` (its `hydra` node dropped)."""
+    if "hydra" in raw:
+        raw = raw.copy()
+        with open_dict(raw):
+            del raw["hydra"]
     cfg = _typed(command, raw)
     validate(cfg, command)
     return cfg

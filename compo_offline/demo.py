@@ -1,19 +1,23 @@
-"""`compo demo`: the whole pipeline, small, in minutes; stages that do not exist yet are skipped.
+"""`compo demo`: the whole pipeline, small, in a few minutes on 2 cores.
 
-Split lists → a warmstart collection on a few tasks → BC, IQL and CP-BC trained on it for a few
-hundred updates. A skipped stage is reported as skipped: the demo never fakes a stage's output.
-Everything goes below `demo.out`; running it again reuses what is already there.
+Split lists → a warmstart collection (per-task SAC) on the demo's training tasks → BC, IQL and
+CP-BC trained for a few hundred updates → each evaluated online on its training and zero-shot
+tasks → the report table. Everything goes below `demo.out`; running it again reuses what is
+already there (finished collections, runs and evaluations are skipped by each stage itself).
 """
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from compo_offline.io import atomic_write_text
-from compo_offline.splits import FAMILIES, check_split_file, write_splits
+from compo_offline.splits import FAMILIES, Split, check_split_file, write_splits
+
+SPLIT_FILE = "demo_split.json"
 
 
 @dataclass(frozen=True)
@@ -21,33 +25,40 @@ class StageResult:
     """What one pipeline stage of the demo did."""
 
     stage: str
-    ran: bool
+    seconds: float
     detail: str
 
     def line(self) -> str:
         """One summary line for the terminal."""
-        return f"{'done   ' if self.ran else 'skipped'}  {self.stage:<8} {self.detail}"
+        return f"done  {self.stage:<8} {self.seconds:6.1f} s  {self.detail}"
 
 
 def _demo_split(cfg: Any, out: Path) -> str:
+    from compo_offline.tasks import parse_tasks
+
     seed = 0 if cfg.seed is None else cfg.seed
     paths = write_splits(out / "splits", FAMILIES, seeds=[seed])
     for path in paths:
         check_split_file(path)
-    return f"wrote and checked {len(paths)} split lists (seed {seed}) in {out / 'splits'}"
+    split = Split(tuple(parse_tasks(cfg.demo.tasks)), tuple(parse_tasks(cfg.demo.test_tasks)))
+    atomic_write_text(out / SPLIT_FILE, split.to_json())
+    return (
+        f"wrote and checked {len(paths)} split lists (seed {seed}) in {out / 'splits'}; "
+        f"the demo's own list: {out / SPLIT_FILE}"
+    )
 
 
 def _demo_collect(cfg: Any, out: Path) -> str:
     from compo_offline.collect import run_collect
     from compo_offline.config import compose
 
-    tasks = ",".join(cfg.demo.tasks)
     overrides = [
         "dataset=warmstart",
         f"data.root={out / 'data'}",
-        f"tasks=[{tasks}]",
+        f"tasks=[{','.join(cfg.demo.tasks)}]",
         f"transitions_per_task={cfg.demo.transitions_per_task}",
         f"seed={cfg.seed}",
+        f"env.horizon={cfg.env.horizon}",
     ]
     files = run_collect(compose("collect", overrides))
     return (
@@ -56,52 +67,73 @@ def _demo_collect(cfg: Any, out: Path) -> str:
     )
 
 
+def _train_overrides(cfg: Any, out: Path, algo: str) -> list[str]:
+    return [
+        f"algo={algo}",
+        "dataset=warmstart",
+        f"data.root={out / 'data'}",
+        f"paths.runs={out / 'runs'}",
+        f"split={out / SPLIT_FILE}",
+        f"seed={cfg.seed}",
+        f"env.horizon={cfg.env.horizon}",
+    ]
+
+
 def _demo_train(cfg: Any, out: Path) -> str:
     from compo_offline.config import compose
-    from compo_offline.splits import Split
-    from compo_offline.tasks import parse_tasks
     from compo_offline.train import CHECKPOINT, run_dir, run_train
 
-    split_file = out / "demo_split.json"
-    atomic_write_text(split_file, Split(tuple(parse_tasks(cfg.demo.tasks)), ()).to_json())
     lines = []
     for algo in cfg.demo.algos:
-        train_cfg = compose(
-            "train",
-            [
-                f"algo={algo}",
-                "dataset=warmstart",
-                f"data.root={out / 'data'}",
-                f"paths.runs={out / 'runs'}",
-                f"split={split_file}",
-                f"seed={cfg.seed}",
-                f"train.steps={cfg.demo.train_steps}",
-                f"train.log_every={max(1, cfg.demo.train_steps // 4)}",
-            ],
-        )
+        steps = cfg.demo.train_steps
+        extra = [f"train.steps={steps}", f"train.log_every={max(1, steps // 4)}"]
+        train_cfg = compose("train", [*_train_overrides(cfg, out, algo), *extra])
         resume = (run_dir(train_cfg) / CHECKPOINT).exists()  # a rerun finds the runs done
         result = run_train(train_cfg, resume=resume)
         lines.append(f"{algo} → {result.run_dir}")
     return f"{cfg.demo.train_steps} updates each: " + "; ".join(lines)
 
 
-# Pipeline order: the function that runs a stage, or why the demo skips it.
-STAGES: dict[str, Callable[[Any, Path], str] | str] = {
+def _demo_eval(cfg: Any, out: Path) -> str:
+    from compo_offline.config import compose
+    from compo_offline.evaluate import run_eval
+
+    lines = []
+    for algo in cfg.demo.algos:
+        result = run_eval(compose("eval", _train_overrides(cfg, out, algo)))
+        groups = result.summary["groups"]
+        scores = ", ".join(f"{g} success {v['success']:.2f}" for g, v in groups.items())
+        lines.append(f"{algo}: {scores} → {result.episodes_csv}")
+    return f"one {cfg.env.horizon}-step window per task: " + "; ".join(lines)
+
+
+def _demo_report(cfg: Any, out: Path) -> str:
+    from compo_offline.config import compose
+    from compo_offline.report import markdown_table, run_report
+
+    result = run_report(compose("report", [f"runs={out / 'runs'}"]))
+    return f"tables and figure in {result.out}\n\n{markdown_table(result.rows)}"
+
+
+# Pipeline order: the function that runs each stage.
+STAGES: dict[str, Callable[[Any, Path], str]] = {
     "split": _demo_split,
     "collect": _demo_collect,
     "train": _demo_train,
-    "eval": "not implemented yet",
-    "report": "not implemented yet",
+    "eval": _demo_eval,
+    "report": _demo_report,
 }
 
 
-def run_demo(cfg: Any) -> list[StageResult]:
-    """Run every stage that exists on tiny sizes below `cfg.demo.out`; report the skipped ones."""
+def run_demo(cfg: Any, echo: Callable[[str], None] = print) -> list[StageResult]:
+    """Run every stage on tiny sizes below `cfg.demo.out`, echoing a line as each one ends."""
     out = Path(cfg.demo.out)
     results = []
     for stage, run in STAGES.items():
-        if isinstance(run, str):
-            results.append(StageResult(stage, False, run))
-        else:
-            results.append(StageResult(stage, True, run(cfg, out)))
+        echo(f"...   {stage}")
+        start = time.perf_counter()
+        detail = run(cfg, out)
+        result = StageResult(stage, time.perf_counter() - start, detail)
+        echo(result.line())
+        results.append(result)
     return results

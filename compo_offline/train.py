@@ -230,10 +230,12 @@ class _Evaluator:
 
     def evaluate(self, step: int) -> dict[str, float]:
         """Mean return and success over the tasks, one window each."""
+        from compo_offline.envs.vector import single_torch_thread
         from compo_offline.evaluate import rollout_window
 
         seed = self._seed + step
-        result = rollout_window(self._policy.act, self._pool, seed=seed, horizon=self._horizon)
+        with single_torch_thread():
+            result = rollout_window(self._policy.act, self._pool, seed=seed, horizon=self._horizon)
         return {
             "eval_return": float(result.returns.mean()),
             "eval_success": float(result.successes.mean()),

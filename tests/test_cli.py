@@ -67,6 +67,10 @@ def test_split_accepts_the_published_family_names(runner: CliRunner, tmp_path: P
         (["train", "algo=foo"], "unknown algo 'foo'; valid: bc, cp_bc, cp_iql, iql"),
         (["train", "--dataset", "medium", "dataset=expert"], "--dataset medium conflicts with the override dataset=expert"),
         (["train", "-m", "seed=0,1"], "--multirun: sweeps are not implemented yet"),
+        (["eval", "/nonexistent/run"], "run directory /nonexistent/run does not exist"),
+        (["eval", "paths.runs=/nonexistent", "seed=4"], "run directory /nonexistent/expert/uniform/bc/seed_4 does not exist"),
+        (["eval", "a", "b"], "one RUN_DIR at most, got a, b"),
+        (["eval", "eval.episodes=0"], "eval.episodes must be >= 1, got 0"),
         (["config", "fit"], "no config for command 'fit'"),
     ],
 )  # fmt: skip
@@ -108,13 +112,6 @@ def test_check_fails_on_a_bad_file_and_names_it(runner: CliRunner, tmp_path: Pat
     assert "1 of 2 split files failed the checks" in result.output
 
 
-@pytest.mark.parametrize("command", ["eval", "report"])
-def test_unbuilt_commands_say_so_and_fail(runner: CliRunner, command: str) -> None:
-    result = runner.invoke(app, [command])
-    assert result.exit_code == 1
-    assert f"compo {command}: not implemented yet" in result.output
-
-
 def test_config_prints_the_composed_config(runner: CliRunner) -> None:
     result = runner.invoke(app, ["config", "train", "algo=iql", "seed=5"])
     assert result.exit_code == 0, result.output
@@ -131,21 +128,29 @@ def test_shorthands_equal_overrides(runner: CliRunner) -> None:
 
 
 @pytest.mark.sim
-def test_demo_runs_every_built_stage_and_reports_the_skipped_ones(tmp_path: Path) -> None:
+def test_demo_runs_every_stage_and_prints_the_report(tmp_path: Path) -> None:
     overrides = [f"paths.runs={tmp_path}", "demo.transitions_per_task=300", "demo.train_steps=20",
-                 "demo.algos=[bc,cp_bc]"]  # fmt: skip
-    results = run_demo(compose("demo", overrides))
-    assert [(r.stage, r.ran) for r in results] == [
-        ("split", True), ("collect", True), ("train", True), ("eval", False), ("report", False),
-    ]  # fmt: skip
+                 "demo.algos=[bc,cp_bc]", "env.horizon=40"]  # fmt: skip
+    lines: list[str] = []
+    results = run_demo(compose("demo", overrides), echo=lines.append)
+    assert [r.stage for r in results] == ["split", "collect", "train", "eval", "report"]
+    assert [line.split()[:2] for line in lines if line.startswith("done")] == [
+        ["done", r.stage] for r in results
+    ]
     out = tmp_path / "demo"
     assert len(list((out / "splits").glob("*/*.json"))) == 34
     assert len(list((out / "data" / "warmstart").glob("*/data.hdf5"))) == 2
-    assert len(list((out / "runs").glob("warmstart/custom-demo_split/*/seed_0/policy.pt"))) == 2
-    assert all("not implemented yet" in r.detail for r in results if not r.ran)
+    runs = out / "runs" / "warmstart" / "custom-demo_split"
+    assert len(list(runs.glob("*/seed_0/policy.pt"))) == 2
+    for algo in ("bc", "cp_bc"):
+        episodes = (runs / algo / "seed_0" / "eval" / "episodes.csv").read_text().splitlines()
+        assert len(episodes) == 1 + 3  # header, 2 train tasks and 1 zero-shot task
+    table = results[-1].detail
+    assert "| warmstart | custom-demo_split | BC | 1 |" in table and "CP-BC" in table
+    assert (out / "runs" / "report" / "results.png").is_file()
     # a second run reuses what is there
-    again = run_demo(compose("demo", overrides))
-    assert [r.ran for r in again] == [r.ran for r in results]
+    again = run_demo(compose("demo", overrides), echo=lines.append)
+    assert again[-1].detail == table
 
 
 _IMPORT_PROBE = """

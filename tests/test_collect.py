@@ -82,5 +82,5 @@ def test_shards_split_the_task_list_into_disjoint_jobs() -> None:
     assert shares[0] == tasks[0::3]
     with pytest.raises(CollectionError, match="0 <= shard < shards"):
         shard_tasks(tasks, 3, 3)
-    with pytest.raises(CollectionError, match="needs behaviour.checkpoint"):
+    with pytest.raises(CollectionError, match=r"needs behaviour\.checkpoint"):
         run_collect(compose("collect", ["dataset=expert", "shards=2"]), progress=False)

@@ -146,7 +146,7 @@ def test_collecting_from_a_given_agent_and_refusals(tmp_path: Path) -> None:
         config(tmp_path, "medium", f"behaviour.checkpoint={snapshot}", data="c"), progress=False
     )
     assert meta(path)["policy"]["threshold_reached"] is None
-    with pytest.raises(BehaviourRunError, match="other settings .*behaviour.gamma"):
+    with pytest.raises(BehaviourRunError, match=r"other settings .*behaviour\.gamma"):
         run_collect(config(tmp_path, "expert", "behaviour.gamma=0.5", data="d"), progress=False)
     with pytest.raises(BehaviourRunError, match="not trained on IIWA_Box_None_Push"):
         run_collect(

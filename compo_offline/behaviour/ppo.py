@@ -14,8 +14,7 @@ from __future__ import annotations
 import dataclasses
 import sys
 import time
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -26,7 +25,7 @@ from omegaconf import DictConfig, OmegaConf
 from torch import nn
 
 from compo_offline.config import PPOConfig
-from compo_offline.envs.vector import VectorEnv
+from compo_offline.envs.vector import VectorEnv, single_torch_thread
 from compo_offline.networks import build_network
 from compo_offline.tasks import HORIZON
 
@@ -306,21 +305,6 @@ def _episode_stats(episodes: list[tuple[float, int, bool]]) -> dict[str, float]:
     }
 
 
-@contextmanager
-def torch_threads(count: int) -> Iterator[None]:
-    """Run the block with `count` torch CPU threads.
-
-    While env worker processes step, extra torch threads only spin and take their cores: on 2
-    cores 500 steps of 2 envs took 30 s with torch's 2 threads and 3.8 s with 1.
-    """
-    before = torch.get_num_threads()
-    torch.set_num_threads(count)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(before)
-
-
 def steps_per_task(cfg: PPOConfig | DictConfig, num_tasks: int, minimum: int = HORIZON) -> int:
     """Each task's steps per epoch: its share of `steps_per_epoch` (never more than `steps`
     in all), at least `minimum` (one full episode)."""
@@ -367,7 +351,7 @@ def train_ppo(
         next_val, boundary = np.zeros((per_task, n)), np.zeros((per_task, n), dtype=bool)
         truncated_rows: list[tuple[int, int, np.ndarray]] = []
         finished: list[list[tuple[float, int, bool]]] = [[] for _ in range(n)]
-        with torch_threads(1):  # the env workers need the cores while they step
+        with single_torch_thread():  # the env workers need the cores while they step
             for t in range(per_task):
                 action, log_prob, value = agent.explore(obs)
                 executed = np.clip(action, -1.0, 1.0)

@@ -35,7 +35,7 @@ import signal
 import time
 import traceback
 import weakref
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from multiprocessing.connection import Connection, wait
 from multiprocessing.process import BaseProcess
 from types import TracebackType
@@ -84,6 +84,23 @@ class WorkerMemory(TypedDict):
     tasks: list[str]
     rss_bytes: int
     peak_rss_bytes: int
+
+
+@contextlib.contextmanager
+def single_torch_thread() -> Iterator[None]:
+    """Run the block (a policy stepping a pool) with one torch CPU thread.
+
+    While the workers step, extra torch threads in the main process only spin and take their
+    cores: on 2 cores, 500 PPO steps of 2 envs took 30 s with torch's 2 threads and 3.8 s with 1.
+    """
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 def make_env(task: Task, **kwargs: Any) -> gymnasium.Env:

@@ -1,0 +1,177 @@
+"""`compo <collect|train|eval> -m`: Hydra sweeps over the same `run_<cmd>` as a single run.
+
+Hydra's compose API cannot sweep, so this module hands a job function to Hydra's own multirun
+machinery, which expands the sweep (comma lists, `range()`, `glob()`, `hydra.sweeper.params` of an
+`experiment=` preset) and runs the jobs through the chosen `hydra/launcher` (basic, joblib,
+submitit_local, submitit_slurm). Each job turns Hydra's config into the typed config, calls the
+run function and records itself in `<sweep dir>/jobs/<num>.json`: a failed job is recorded and
+returns, so the other jobs go on. The sweep folder is
+`<paths.runs>/sweeps/<command>/<timestamp>/` (Hydra's per-job folders, `.submitit/`), and
+`index.jsonl` there merges the job records, one line per job, once the launcher returns.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import logging
+from dataclasses import dataclass
+from datetime import datetime
+from pathlib import Path
+from typing import Any, Final
+
+from omegaconf import DictConfig
+
+from compo_offline.config import ConfigError, typed_config
+from compo_offline.errors import UserError
+from compo_offline.io import atomic_write_text
+from compo_offline.resources import conf_dir
+
+SWEEP_COMMANDS: Final = ("collect", "train", "eval")
+JOBS: Final = "jobs"  # one record per job, written by the job itself
+INDEX: Final = "index.jsonl"  # all records, merged at the end of the sweep
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class SweepResult:
+    """The sweep folder, its merged index and one record per job (sorted by job number)."""
+
+    sweep_dir: Path
+    index: Path
+    jobs: list[dict[str, Any]]
+
+    @property
+    def failed(self) -> list[dict[str, Any]]:
+        """The records of the jobs that did not end ok (failed, or never finished)."""
+        return [job for job in self.jobs if job["status"] != "ok"]
+
+    def failure_lines(self) -> list[str]:
+        """One line per failed job: its number, the overrides that set it apart, the error."""
+        common = set.intersection(*(set(job["overrides"]) for job in self.jobs))
+        return [
+            f"job {job['job']} failed ({' '.join(o for o in job['overrides'] if o not in common)})"
+            f": {job['error']}"
+            for job in self.failed
+        ]
+
+
+def _now() -> str:
+    return datetime.now().isoformat(timespec="seconds")
+
+
+def _one_line(err: BaseException) -> str:
+    text = " ".join(str(err).split()) or "(no message)"
+    return text if isinstance(err, UserError) else f"{type(err).__name__}: {text}"
+
+
+def _run(command: str, cfg: DictConfig, resume: bool) -> None:
+    if command == "train":
+        from compo_offline.train import run_train
+
+        run_train(cfg, resume=resume, progress=False)
+    elif command == "collect":
+        from compo_offline.collect import run_collect
+
+        run_collect(cfg, progress=False)
+    else:
+        from compo_offline.evaluate import run_eval
+
+        run_eval(cfg, progress=False)
+
+
+def _output(command: str, cfg: DictConfig) -> Path:
+    """Where the job writes: its run directory, or the dataset folder for collect."""
+    if command == "train":
+        from compo_offline.train import run_dir
+
+        return run_dir(cfg)
+    if command == "eval":
+        from compo_offline.evaluate import eval_run_dir
+
+        return eval_run_dir(cfg)
+    return Path(cfg.data.root) / cfg.dataset.folder
+
+
+def _job(command: str, resume: bool, raw: DictConfig) -> dict[str, Any]:
+    """One sweep job (Hydra's task function): run it, record how it ended, never raise."""
+    from hydra.core.hydra_config import HydraConfig
+
+    hydra = HydraConfig.get()
+    record: dict[str, Any] = {
+        "job": int(hydra.job.num),
+        "overrides": list(hydra.overrides.task),
+        "status": "running",
+        "error": None,
+        "output": None,
+        "start": _now(),
+        "end": None,
+    }
+    path = Path(hydra.sweep.dir) / JOBS / f"{record['job']}.json"
+    atomic_write_text(path, json.dumps(record) + "\n")
+    try:
+        cfg = typed_config(command, raw)
+        record["output"] = str(_output(command, cfg))
+        _run(command, cfg, resume)
+        record["status"] = "ok"
+    except Exception as err:  # a failed job must not stop the sweep: record it and go on
+        record.update(status="failed", error=_one_line(err))
+        log.error("job %d failed: %s", record["job"], record["error"],
+                  exc_info=not isinstance(err, UserError))  # fmt: skip
+    record["end"] = _now()
+    atomic_write_text(path, json.dumps(record) + "\n")
+    return record
+
+
+def _merge(sweep_dir: Path) -> SweepResult:
+    """Read the job records; a job that never wrote its end counts as failed."""
+    jobs = []
+    for path in (sweep_dir / JOBS).glob("*.json"):
+        job = json.loads(path.read_text())
+        if job["status"] == "running":
+            job.update(status="failed", error="the job did not finish (killed or timed out)")
+        jobs.append(job)
+    jobs.sort(key=lambda job: job["job"])
+    index = atomic_write_text(sweep_dir / INDEX, "".join(json.dumps(job) + "\n" for job in jobs))
+    return SweepResult(sweep_dir, index, jobs)
+
+
+def run_sweep(command: str, overrides: list[str], *, resume: bool = False) -> SweepResult:
+    """Run the sweep of `command` the overrides describe; see the module docstring."""
+    from hydra import initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+    from hydra.errors import HydraException
+    from hydra.types import RunMode
+    from omegaconf.errors import OmegaConfBaseException
+
+    if command not in SWEEP_COMMANDS:
+        raise ConfigError(f"sweeps apply to {', '.join(SWEEP_COMMANDS)}, not {command}")
+    for override in overrides:
+        if "=" not in override and not override.startswith("~"):
+            raise ConfigError(f"not an override: {override!r}; write key=value, e.g. seed=0,1")
+    stamp = datetime.now().strftime("%Y-%m-%d_%H-%M-%S")
+    folders = [
+        f"hydra.sweep.dir=${{paths.runs}}/sweeps/{command}/{stamp}",
+        f"hydra.run.dir=${{paths.runs}}/hydra/{command}/{stamp}",
+        "hydra.job.chdir=false",
+        "hydra.mode=MULTIRUN",
+    ]
+    args = [*overrides, *folders]
+    task = functools.partial(_job, command, resume)
+    if GlobalHydra.instance().is_initialized():
+        GlobalHydra.instance().clear()
+    with initialize_config_dir(config_dir=str(conf_dir()), job_name=command, version_base="1.3"):
+        hydra = GlobalHydra.instance().hydra
+        assert hydra is not None
+        try:
+            # composed once up front: bad overrides fail before any job, and it names the folder
+            master = hydra.compose_config(command, args, run_mode=RunMode.MULTIRUN)
+            sweep_dir = Path(str(master.hydra.sweep.dir))
+            try:  # a job's own config (e.g. algo=bc,nonexistent) fails while launching
+                hydra.multirun(config_name=command, task_function=task, overrides=args)
+            finally:
+                result = _merge(sweep_dir)
+        except (HydraException, OmegaConfBaseException) as err:
+            raise ConfigError(f"bad sweep: {' '.join(str(err).split())}") from None
+    return result
