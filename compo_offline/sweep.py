@@ -49,7 +49,8 @@ class SweepResult:
 
     def failure_lines(self) -> list[str]:
         """One line per failed job: its number, the overrides that set it apart, the error."""
-        common = set.intersection(*(set(job["overrides"]) for job in self.jobs))
+        sets = [set(job["overrides"]) for job in self.jobs]
+        common = set.intersection(*sets) if len(sets) > 1 else set()
         return [
             f"job {job['job']} failed ({' '.join(o for o in job['overrides'] if o not in common)})"
             f": {job['error']}"
@@ -98,17 +99,17 @@ def _job(command: str, resume: bool, raw: DictConfig) -> dict[str, Any]:
     """One sweep job (Hydra's task function): run it, record how it ended, never raise."""
     from hydra.core.hydra_config import HydraConfig
 
-    hydra = HydraConfig.get()
+    job = HydraConfig.get()
     record: dict[str, Any] = {
-        "job": int(hydra.job.num),
-        "overrides": list(hydra.overrides.task),
+        "job": int(job.job.num),
+        "overrides": list(job.overrides.task),
         "status": "running",
         "error": None,
         "output": None,
         "start": _now(),
         "end": None,
     }
-    path = Path(hydra.sweep.dir) / JOBS / f"{record['job']}.json"
+    path = Path(job.sweep.dir) / JOBS / f"{record['job']}.json"
     atomic_write_text(path, json.dumps(record) + "\n")
     try:
         cfg = typed_config(command, raw)
@@ -168,10 +169,13 @@ def run_sweep(command: str, overrides: list[str], *, resume: bool = False) -> Sw
             # composed once up front: bad overrides fail before any job, and it names the folder
             master = hydra.compose_config(command, args, run_mode=RunMode.MULTIRUN)
             sweep_dir = Path(str(master.hydra.sweep.dir))
-            try:  # a job's own config (e.g. algo=bc,nonexistent) fails while launching
+            if sweep_dir.exists():  # another sweep of this command started in the same second
+                raise ConfigError(f"sweep folder {sweep_dir} exists already; start again")
+            try:  # a job whose config Hydra cannot build fails the launch: merge what ran
                 hydra.multirun(config_name=command, task_function=task, overrides=args)
             finally:
                 result = _merge(sweep_dir)
         except (HydraException, OmegaConfBaseException) as err:
-            raise ConfigError(f"bad sweep: {' '.join(str(err).split())}") from None
+            message = str(err).partition("Config search path")[0]  # the rest lists folders
+            raise ConfigError(f"bad sweep: {' '.join(message.split())}") from None
     return result

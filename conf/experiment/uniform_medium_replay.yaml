@@ -1,0 +1,12 @@
+# @package _global_
+# The paper's uniform table, medium-replay rows: BC, IQL, CP-BC and CP-IQL × seeds 0-2 (12
+# jobs). `compo train -m experiment=uniform_medium_replay`, then `compo eval -m` with it.
+defaults:
+  - override /dataset: medium-replay
+  - override /sampling: uniform
+
+hydra:
+  sweeper:
+    params:
+      algo: bc,iql,cp_bc,cp_iql
+      seed: 0,1,2
