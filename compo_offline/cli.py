@@ -361,11 +361,12 @@ def data_export(
 
 @app.command()
 @_user_errors
-def demo(overrides: Overrides = None, seed: SeedOpt = None) -> None:
+def demo(overrides: Overrides = None, seed: SeedOpt = None, multirun: Multirun = False) -> None:
     """Run the whole pipeline small: split, collect, train, eval, report, in a few minutes."""
     from compo_offline.config import compose
     from compo_offline.demo import run_demo
 
+    _no_multirun(multirun, "demo")
     run_demo(compose("demo", merge_shorthands(overrides, seed=seed)), echo=typer.echo)
 
 

@@ -249,8 +249,6 @@ def _ppo_source(cfg: Any, tasks: list[Task], progress: bool) -> Path:
 
     given = cfg.behaviour.checkpoint
     if given is None:
-        if cfg.behaviour.record_replay:
-            check_free_disk(Path(cfg.paths.runs), int(cfg.behaviour.steps))
         return PPORun(cfg, tasks).train(progress=progress)
     path = Path(given)
     if path.is_dir() and (path / PROGRESS).is_file():

@@ -75,8 +75,11 @@ def per_task_returns(run: Path, epochs: int) -> dict[str, list[float]]:
 
 
 def curve(args: argparse.Namespace) -> None:
+    import torch
+
     from compo_offline.behaviour.ppo_run import PPORun
 
+    torch.set_num_threads(args.threads)
     root = Path(tempfile.mkdtemp(prefix="bench-ppo-"))
     cfg = compose(
         "collect",
@@ -164,17 +167,22 @@ def throughput(args: argparse.Namespace) -> None:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    sub = parser.add_subparsers(dest="bench", required=True)
+    sub = parser.add_subparsers(dest="bench")  # none: both, with their defaults
     c = sub.add_parser("curve")
     c.add_argument("--steps", type=int, default=200_000)
     c.add_argument("--workers", type=int, default=2)
     c.add_argument("--seed", type=int, default=0)
+    c.add_argument("--threads", type=int, default=1, help="torch threads of the PPO update")
     c.add_argument("--random-episodes", type=int, default=10)
     c.add_argument("--png", default="docs/ppo_4task_curve.png")
     t = sub.add_parser("throughput")
     t.add_argument("--rows", type=int, default=5000)
     args = parser.parse_args()
-    {"curve": curve, "throughput": throughput}[args.bench](args)
+    if args.bench is None:
+        throughput(parser.parse_args(["throughput"]))
+        curve(parser.parse_args(["curve"]))
+    else:
+        {"curve": curve, "throughput": throughput}[args.bench](args)
 
 
 if __name__ == "__main__":

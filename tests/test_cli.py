@@ -70,6 +70,7 @@ def test_split_accepts_the_published_family_names(runner: CliRunner, tmp_path: P
         (["train", "-m", "algo=bc,foo"], "bad sweep: In 'shared': Could not find 'algo/foo'"),
         (["split", "-m", "seed=0,1"], "--multirun: sweeps apply to collect, train and eval, not split"),
         (["report", "-m"], "--multirun: sweeps apply to collect, train and eval, not report"),
+        (["demo", "-m"], "--multirun: sweeps apply to collect, train and eval, not demo"),
         (["eval", "/nonexistent/run"], "run directory /nonexistent/run does not exist"),
         (["eval", "paths.runs=/nonexistent", "seed=4"], "run directory /nonexistent/expert/uniform/bc/seed_4 does not exist"),
         (["eval", "a", "b"], "one RUN_DIR at most, got a, b"),

@@ -178,3 +178,20 @@ def test_task_set_labels_do_not_depend_on_order() -> None:
     assert task_set_label(tasks) == task_set_label(tasks[::-1])
     assert task_set_label(tasks).startswith("2tasks-")
     assert task_set_label(all_tasks()) == "all"
+
+
+@pytest.mark.slow
+@pytest.mark.sim
+def test_the_smoke_preset_collects_verified_expert_data(tmp_path: Path) -> None:
+    cfg = compose("collect", ["dataset=expert", "debug=smoke", f"data.root={tmp_path / 'data'}",
+                              f"paths.runs={tmp_path / 'runs'}"])  # fmt: skip
+    files = run_collect(cfg, progress=False)
+    assert len(files) == 2
+    for path in files:
+        report = verify_path(path, expect_rows=2000)
+        assert not report.errors and not report.warnings, report
+        ends, terminals, _ = episode_ends(path)
+        lengths = np.diff(np.concatenate(([-1], ends)))
+        ended = terminals[ends[:-1]]
+        assert all(n == 500 for n, t in zip(lengths[:-1], ended, strict=True) if not t)
+        assert meta(path)["policy"]["threshold_reached"] is False

@@ -312,8 +312,12 @@ class PPORun:
         stop_early = bool(self.behaviour.stop_when_reached) and self.all_reached()
         if self.finished and (self.epochs_done >= self.epochs or stop_early):
             return self.dir
-        self._trim_metrics()
         n = len(self.tasks)
+        if self.record:
+            from compo_offline.collect import check_free_disk
+
+            check_free_disk(self.dir, (self.epochs - self.epochs_done) * self.per_task * n)
+        self._trim_metrics()
         window = int(self.behaviour.success_window)
         collecting = copy.deepcopy(agent.actor.state_dict())  # the actor of the coming epoch
         rows: list[list[tuple[Any, ...]]] = [[] for _ in range(n)]
