@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 from pathlib import Path
 
@@ -28,3 +29,25 @@ def published_splits() -> Path:
 @pytest.fixture
 def runner() -> CliRunner:
     return CliRunner()
+
+
+@pytest.fixture(scope="module")
+def data_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Expert data (6 synthetic episodes each) of the run-level tests' tasks."""
+    from tests.data.synthetic_data import RUN_TASKS, write_task
+
+    root = tmp_path_factory.mktemp("data")
+    for i, task in enumerate(RUN_TASKS):
+        write_task(root, "expert", task, count=6, first_seed=10 * i)
+    return root
+
+
+@pytest.fixture(scope="module")
+def split_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A split of the run-level tests' tasks: the first two train, the third zero-shot."""
+    from tests.data.synthetic_data import RUN_TASKS
+
+    path = tmp_path_factory.mktemp("split") / "three.json"
+    train, test = [t.to_list() for t in RUN_TASKS[:2]], [RUN_TASKS[2].to_list()]
+    path.write_text(json.dumps({"train": train, "test": test}))
+    return path

@@ -14,28 +14,7 @@ from compo_offline.cli import app
 from compo_offline.config import compose
 from compo_offline.resources import conf_dir
 from compo_offline.sweep import run_sweep
-from compo_offline.tasks import Task
-from tests.data.synthetic_data import write_task
-
-TASKS = [Task.parse(n) for n in ("IIWA_Box_None_Push", "Jaco_Plate_GoalWall_Shelf",
-                                 "Panda_Hollowbox_ObjectWall_Trashcan")]  # fmt: skip
-
-
-@pytest.fixture(scope="module")
-def data_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    root = tmp_path_factory.mktemp("data")
-    for i, task in enumerate(TASKS):
-        write_task(root, "expert", task, count=4, first_seed=10 * i)
-    return root
-
-
-@pytest.fixture(scope="module")
-def split_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    path = tmp_path_factory.mktemp("split") / "three.json"
-    path.write_text(
-        json.dumps({"train": [t.to_list() for t in TASKS[:2]], "test": [TASKS[2].to_list()]})
-    )
-    return path
+from tests.data.synthetic_data import RUN_TASKS as TASKS
 
 
 @pytest.fixture

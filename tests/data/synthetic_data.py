@@ -17,6 +17,15 @@ from compo_offline.tasks import ACTION_DIM, OBS_DIM, ONE_HOT_KEYS, Task, observa
 POLICY = {"kind": "synthetic", "seed": 0}
 CONFIG = {"steps": 20}
 KEYS = ("observations", "actions", "rewards", "terminals", "timeouts", "successes")
+# Two training tasks and one zero-shot task of the run-level tests (train, eval, sweeps).
+RUN_TASKS = [
+    Task.parse(n)
+    for n in (
+        "IIWA_Box_None_Push",
+        "Jaco_Plate_GoalWall_Shelf",
+        "Panda_Hollowbox_ObjectWall_Trashcan",
+    )
+]
 
 
 def id_columns() -> np.ndarray:
