@@ -217,6 +217,8 @@ class EvalOptions:
 @dataclass
 class EvalConfig(SharedConfig):
     run: str | None = None  # run directory (None: the one the overrides name, as in compo train)
+    episodes: int = 1  # short for eval.episodes
+    video: bool = False  # short for eval.video
     eval: EvalOptions = field(default_factory=EvalOptions)
 
 

@@ -6,12 +6,14 @@ defaults:
   - debug: null
 
 run: null                  # run directory; null: the one the other overrides name (as compo train)
+episodes: 1                # episodes per task (the paper: 1; the paper's code: 10)
+video: false               # a GIF of episode 0 per task in <run>/eval/videos/ (needs MUJOCO_GL)
 eval:
-  episodes: 1              # episodes per task (the paper: 1; the paper's code: 10)
+  episodes: ${episodes}    # `episodes=` and `video=` are short for these two
   seed: 0                  # episode k of every task starts from env seed seed + k
   workers: 2               # env processes; one batched policy call per step for all tasks
   reset_on_terminate: true # an early Push termination resets and runs on to env.horizon steps
   tasks_per_pool: null     # envs built at once (null: every task; each costs ~35 MB)
-  video: false             # a GIF of episode 0 per task in <run>/eval/videos/ (needs MUJOCO_GL)
+  video: ${video}
   video_size: 128          # frame width and height in pixels
   video_every: 5           # render every k-th step

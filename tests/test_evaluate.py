@@ -136,7 +136,7 @@ def eval_config(run: Path, *extra: str):
     return compose("eval", [f"run={run}", f"env.horizon={HORIZON}", "device=cpu", *extra])
 
 
-SETTINGS = ("eval.episodes=2", "eval.seed=3")
+SETTINGS = ("episodes=2", "eval.seed=3")  # episodes= is short for eval.episodes
 
 
 @pytest.fixture(scope="module")
