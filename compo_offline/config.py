@@ -406,6 +406,14 @@ def validate(cfg: DictConfig, command: str) -> None:
             )
 
 
+def differences(old: Any, new: Any, prefix: str = "") -> list[str]:
+    """The dotted keys whose values differ between two nested dicts (what a resume refuses)."""
+    if isinstance(old, dict) and isinstance(new, dict):
+        keys = sorted(set(old) | set(new))
+        return [d for k in keys for d in differences(old.get(k), new.get(k), f"{prefix}{k}.")]
+    return [] if old == new else [prefix.rstrip(".")]
+
+
 def to_yaml(cfg: DictConfig) -> str:
     """The resolved config as YAML (what `compo config` prints and run directories store)."""
     return OmegaConf.to_yaml(cfg, resolve=True)

@@ -31,7 +31,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from compo_offline.algos import TensorBatch, algo_label, build_algorithm
-from compo_offline.config import to_yaml
+from compo_offline.config import differences, to_yaml
 from compo_offline.errors import UserError
 from compo_offline.io import atomic_write_text
 from compo_offline.resources import splits_dir
@@ -125,13 +125,6 @@ def _comparable(cfg: Any) -> dict[str, Any]:
     return {str(k): v for k, v in plain.items()}
 
 
-def _differences(old: Any, new: Any, prefix: str = "") -> list[str]:
-    if isinstance(old, dict) and isinstance(new, dict):
-        keys = sorted(set(old) | set(new))
-        return [d for k in keys for d in _differences(old.get(k), new.get(k), f"{prefix}{k}.")]
-    return [] if old == new else [prefix.rstrip(".")]
-
-
 def _prepare_run_dir(cfg: Any, directory: Path, split: Split, resume: bool) -> None:
     """Refuse to overwrite a finished run or to resume with another config; write the run files."""
     saved = directory / "config.yaml"
@@ -142,7 +135,7 @@ def _prepare_run_dir(cfg: Any, directory: Path, split: Split, resume: bool) -> N
                 f"{directory} holds a {state} run; pass --resume to continue it up to "
                 "train.steps, or choose another seed or paths.runs"
             )
-        changed = _differences(_comparable(OmegaConf.load(saved)), _comparable(cfg))
+        changed = differences(_comparable(OmegaConf.load(saved)), _comparable(cfg))
         if changed:
             raise TrainingError(
                 f"cannot resume {directory}: its config differs in {', '.join(changed)} "

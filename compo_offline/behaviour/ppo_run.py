@@ -40,6 +40,7 @@ from compo_offline.behaviour.ppo import (
     steps_per_task,
     train_ppo,
 )
+from compo_offline.config import differences
 from compo_offline.data import DatasetWriter
 from compo_offline.data.layout import task_dir
 from compo_offline.errors import UserError
@@ -175,12 +176,10 @@ class PPORun:
         }
 
     def _saved_config(self) -> None:
-        from compo_offline.train import _differences
-
         saved, settings = self.dir / CONFIG, self._settings()
         if saved.exists():
             old = OmegaConf.to_container(OmegaConf.load(saved))
-            changed = [k for k in _differences(old, settings) if k != "behaviour.steps"]
+            changed = [k for k in differences(old, settings) if k != "behaviour.steps"]
             if changed:
                 raise BehaviourRunError(
                     f"the PPO run {self.dir} was trained with other settings "
