@@ -139,27 +139,46 @@ def _bar(task: Task, budget: int, progress: bool) -> Any:
     return tqdm(total=budget, desc=task.name, unit="step", disable=not progress, dynamic_ncols=True)
 
 
+def _record_task(
+    cfg: Any,
+    task: Task,
+    policy: dict[str, Any],
+    config: dict[str, Any],
+    drive: Callable[[Any, _Recorder], None],
+    progress: bool,
+) -> Path:
+    """Open the env and the task's writer, let `drive(env, recorder)` step it, finish the file."""
+    from compo_offline.data import DatasetWriter
+    from compo_offline.envs import make
+
+    env = make(task, horizon=cfg.env.horizon)
+    bar = _bar(task, int(cfg.transitions_per_task), progress)
+    with DatasetWriter(
+        cfg.data.root, cfg.dataset.name, task, policy=policy, config=config, fresh=True
+    ) as writer:
+        recorder = _Recorder(writer, bar)
+        drive(env, recorder)
+        recorder.finish()
+        path = writer.finish()
+    bar.close()
+    env.close()
+    return path
+
+
 def collect_warmstart_task(cfg: Any, task: Task, seed: int, progress: bool = True) -> Path:
     """Train one SAC agent on `task` and record every transition it sees."""
     from omegaconf import OmegaConf
 
     from compo_offline.behaviour.sac import train_sac
-    from compo_offline.data import DatasetWriter
-    from compo_offline.envs import make
 
-    budget = int(cfg.transitions_per_task)
-    sac_cfg = OmegaConf.merge(cfg.behaviour, {"steps": budget})
+    sac_cfg = OmegaConf.merge(cfg.behaviour, {"steps": int(cfg.transitions_per_task)})
     policy = {
         "kind": "sac",
         "seed": seed,
         "actions": "sampled (uniform for the first start_steps), clipped to [-1, 1] as executed",
     }
-    env = make(task, horizon=cfg.env.horizon)
-    bar = _bar(task, budget, progress)
-    with DatasetWriter(
-        cfg.data.root, "warmstart", task, policy=policy, config=_config_dict(sac_cfg), fresh=True
-    ) as writer:
-        recorder = _Recorder(writer, bar)
+
+    def drive(env: Any, recorder: _Recorder) -> None:
         train_sac(
             env,
             sac_cfg,
@@ -167,11 +186,8 @@ def collect_warmstart_task(cfg: Any, task: Task, seed: int, progress: bool = Tru
             on_transition=lambda o, a, r, te, tr, _, info: recorder.record(o, a, r, te, tr, info),
             progress=False,
         )
-        recorder.finish()
-        path = writer.finish()
-    bar.close()
-    env.close()
-    return path
+
+    return _record_task(cfg, task, policy, _config_dict(sac_cfg), drive, progress)
 
 
 def collect_snapshot_task(
@@ -182,33 +198,22 @@ def collect_snapshot_task(
 
     from compo_offline.behaviour.ppo import sample_actions
     from compo_offline.behaviour.ppo_run import load_snapshot
-    from compo_offline.data import DatasetWriter
-    from compo_offline.envs import make
 
     torch.set_num_threads(1)  # one observation per step: threads only add overhead
     actor, log_std = load_snapshot(snapshot.path)
     generator = torch.Generator().manual_seed(seed)
-    budget = int(cfg.transitions_per_task)
-    env = make(task, horizon=cfg.env.horizon)
-    bar = _bar(task, budget, progress)
-    obs, _ = env.reset(seed=seed)
-    with DatasetWriter(
-        cfg.data.root, cfg.dataset.name, task, policy=policy,
-        config=_config_dict(cfg.behaviour), fresh=True,
-    ) as writer:  # fmt: skip
-        recorder = _Recorder(writer, bar)
-        for _ in range(budget):
+
+    def drive(env: Any, recorder: _Recorder) -> None:
+        obs, _ = env.reset(seed=seed)
+        for _ in range(int(cfg.transitions_per_task)):
             with torch.no_grad():
                 sample, _ = sample_actions(actor, log_std, torch.from_numpy(obs[None]), generator)
             action = np.clip(sample[0].numpy(), -1.0, 1.0)
             next_obs, reward, terminated, truncated, info = env.step(action)
             recorder.record(obs, action, float(reward), terminated, truncated, info)
             obs = env.reset()[0] if terminated or truncated else next_obs
-        recorder.finish()
-        path = writer.finish()
-    bar.close()
-    env.close()
-    return path
+
+    return _record_task(cfg, task, policy, _config_dict(cfg.behaviour), drive, progress)
 
 
 def collect_replay_task(

@@ -148,6 +148,9 @@ def test_collecting_from_a_given_agent_and_refusals(tmp_path: Path) -> None:
     assert meta(path)["policy"]["threshold_reached"] is None
     with pytest.raises(BehaviourRunError, match=r"other settings .*behaviour\.gamma"):
         run_collect(config(tmp_path, "expert", "behaviour.gamma=0.5", data="d"), progress=False)
+    with pytest.raises(BehaviourRunError, match=r"behaviour\.success_window must be >= 1, got 0"):
+        window = config(tmp_path, "expert", "behaviour.success_window=0", data="f")
+        run_collect(window, progress=False)
     with pytest.raises(BehaviourRunError, match="not trained on IIWA_Box_None_Push"):
         run_collect(
             config(tmp_path, "expert", f"behaviour.checkpoint={run}", task=PICK.replace(
