@@ -250,7 +250,7 @@ def _warn(message: str) -> None:
 
 def _ppo_source(cfg: Any, tasks: list[Task], progress: bool) -> Path:
     """The PPO run directory (trained or resumed here unless given) or a snapshot file."""
-    from compo_offline.behaviour.ppo_run import PROGRESS, PPORun
+    from compo_offline.behaviour.ppo_run import PROGRESS, PPORun, load_snapshot
 
     given = cfg.behaviour.checkpoint
     if given is None:
@@ -259,6 +259,7 @@ def _ppo_source(cfg: Any, tasks: list[Task], progress: bool) -> Path:
     if path.is_dir() and (path / PROGRESS).is_file():
         return path
     if path.is_file() and path.suffix == ".pt":
+        load_snapshot(path)  # a file that is not a snapshot fails here, before any worker starts
         return path
     raise CollectionError(
         f"behaviour.checkpoint={given}: not a PPO run directory (with {PROGRESS}) "

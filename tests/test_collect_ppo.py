@@ -146,6 +146,9 @@ def test_collecting_from_a_given_agent_and_refusals(tmp_path: Path) -> None:
         config(tmp_path, "medium", f"behaviour.checkpoint={snapshot}", data="c"), progress=False
     )
     assert meta(path)["policy"]["threshold_reached"] is None
+    with pytest.raises(BehaviourRunError, match="is not a PPO snapshot"):
+        bad = config(tmp_path, "medium", f"behaviour.checkpoint={run / 'checkpoint.pt'}", data="g")
+        run_collect(bad, progress=False)
     with pytest.raises(BehaviourRunError, match=r"other settings .*behaviour\.gamma"):
         run_collect(config(tmp_path, "expert", "behaviour.gamma=0.5", data="d"), progress=False)
     with pytest.raises(BehaviourRunError, match=r"behaviour\.success_window must be >= 1, got 0"):

@@ -24,13 +24,14 @@ import csv
 import hashlib
 import json
 import math
+import pickle
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Final
 
 import numpy as np
 import torch
-from omegaconf import OmegaConf
+from omegaconf import DictConfig, OmegaConf
 from torch import nn
 
 from compo_offline.behaviour.ppo import (
@@ -92,8 +93,16 @@ class Snapshot:
 
 def load_snapshot(path: Path, device: torch.device | str = "cpu") -> tuple[nn.Module, torch.Tensor]:
     """The actor and fixed log-std saved in a snapshot file."""
-    state = torch.load(path, map_location=device, weights_only=True)
+    try:
+        state = torch.load(path, map_location=device, weights_only=True)
+    except (RuntimeError, EOFError, pickle.UnpicklingError) as err:
+        raise BehaviourRunError(f"cannot read {path}: {str(err).splitlines()[0]}") from None
+    if not isinstance(state, dict) or not {"ppo", "actor"} <= set(state):
+        raise BehaviourRunError(
+            f"{path} is not a PPO snapshot (snapshots/epoch_<k>.pt of a PPO run directory)"
+        )
     cfg = OmegaConf.create(state["ppo"])
+    assert isinstance(cfg, DictConfig)
     actor = build_actor(cfg, cfg.network, OBS_DIM, ACTION_DIM).to(device)
     actor.load_state_dict(state["actor"])
     actor.eval()
