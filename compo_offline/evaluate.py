@@ -215,7 +215,7 @@ class _FrameRecorder(gymnasium.Wrapper):
     """Puts a frame into the infos of the window that starts with reset(seed=record_seed).
 
     It renders with its own renderer, without multisampling, shadows and reflections: with
-    software rendering (osmesa) that is about 15× faster than the env's `render()`.
+    software rendering (osmesa) that is much faster than the env's `render()` (not benchmarked).
     """
 
     def __init__(
