@@ -37,6 +37,9 @@ BIN2_POS: Final = {
 SHELF_POS: Final = (0.1, 0.33, 0.8)
 ARENA_MEMORY: Final = "16M"  # MuJoCo's per-MjData arena for contacts and constraints
 TRASHCAN_POS: Final = (0.1, 0.18, 0.825)
+# Hand bodies whose place in their last link robosuite 1.5 changed (spec §8.8): the original
+# benchmark's value, so that grip site, grasps and the published data's geometry agree.
+ORIGINAL_HAND_POS: Final = {"Kinova3": "0 0 -0.065"}  # robosuite 1.5: "0 0 -0.0615"
 
 
 @dataclass(frozen=True)
@@ -360,6 +363,7 @@ def compile_task(task: Task) -> tuple[Any, dict[str, Any]]:
     Returns the `mujoco.MjModel` and the robosuite model parts whose names the env looks up
     (robot, gripper, object, goal marker, obstacle or None).
     """
+    import mujoco
     from robosuite.models.arenas import Arena
     from robosuite.models.bases import robot_base_factory
     from robosuite.models.grippers import gripper_factory
@@ -368,6 +372,9 @@ def compile_task(task: Task) -> tuple[Any, dict[str, Any]]:
     from robosuite.models.tasks import ManipulationTask
 
     robot = create_robot(task.robot, idn=0)
+    if task.robot in ORIGINAL_HAND_POS:
+        hand = robot.worldbody.find(f".//body[@name='{robot.eef_name['right']}']")
+        hand.set("pos", ORIGINAL_HAND_POS[task.robot])
     robot.add_base(base=robot_base_factory("RethinkMount", idn=0))
     gripper = gripper_factory("RethinkGripper", idn="0_right")
     robot.add_gripper(gripper, robot.eef_name["right"])
@@ -410,6 +417,10 @@ def compile_task(task: Task) -> tuple[Any, dict[str, Any]]:
     # few hundred contacts and constraint rows at most
     model.root.find("size").attrib = {"memory": ARENA_MEMORY}
     mj_model = model.get_model(mode="mujoco")
+    # Convex pairs without a dedicated collider (the gripper's cylinder base against the shelf or
+    # a wall) go through libccd, as in MuJoCo 2.3.7: 3.3's native CCD, its default, places those
+    # contacts differently (a replayed Kinova3 shelf grasp drifts 0.4 mm with it, 1e-7 m without).
+    mj_model.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_NATIVECCD)
     _return_freed_memory()
     return mj_model, {
         "robot": robot,

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 from collections.abc import Callable
 from pathlib import Path
 
@@ -24,16 +23,16 @@ pytestmark = pytest.mark.sim
 
 Build = Callable[[str], CompoSuiteEnv]
 LAYOUT = observation_layout(True)
+GOLDEN = Path(__file__).parent / "golden"
+# the golden values are rounded to 6 decimals; the observation is float32
+ROUNDED = 5e-7 + 1e-7
 F = LAYOUT.fields
 
 
 @pytest.fixture(scope="module")
 def golden() -> dict:
-    path = Path(os.environ.get("COMPO_SHARED", Path(__file__).parents[3] / "shared"))
-    path = path / "spec" / "golden_values_robosuite14.json"
-    if not path.is_file():
-        pytest.skip(f"golden values not found at {path}")
-    return json.loads(path.read_text())
+    """Reset-time values measured on the original benchmark (6 decimals)."""
+    return json.loads((GOLDEN / "golden_values_robosuite14.json").read_text())
 
 
 def reset_obs(env: CompoSuiteEnv, seed: int = 0) -> np.ndarray:
@@ -48,12 +47,7 @@ def test_reset_proprio_matches_the_original(build_env: Build, golden: dict, task
     env = build_env(task)
     proprio = reset_obs(env)[LAYOUT.groups["robot0_proprio-state"]].astype(np.float64)
     expected = np.array(golden["proprio_at_reset"][env.task.robot])
-    eef_z = F["robot0_eef_pos"].start - LAYOUT.groups["robot0_proprio-state"].start + 2
-    if env.task.robot == "Kinova3":
-        # robosuite 1.5 moved Kinova3's right_hand body 3.5 mm up the last link (spec §8.8)
-        assert proprio[eef_z] - expected[eef_z] == pytest.approx(0.0035, abs=1e-4)
-        proprio[eef_z] = expected[eef_z]
-    np.testing.assert_allclose(proprio, expected, atol=1e-3)
+    np.testing.assert_allclose(proprio, expected, rtol=0, atol=ROUNDED)
 
 
 @pytest.mark.parametrize("obstacle", ["None", "GoalWall", "ObjectDoor", "ObjectWall"])
@@ -62,7 +56,9 @@ def test_reset_obstacle_state_matches_the_original(
 ) -> None:
     task = "IIWA_Box_None_PickPlace" if obstacle == "None" else f"IIWA_Box_{obstacle}_Push"
     state = reset_obs(build_env(task))[LAYOUT.groups["obstacle-state"]]
-    np.testing.assert_allclose(state, golden["obstacle_state_at_reset_IIWA"][obstacle], atol=1e-3)
+    np.testing.assert_allclose(
+        state, golden["obstacle_state_at_reset_IIWA"][obstacle], rtol=0, atol=ROUNDED
+    )
 
 
 def test_goal_positions_match_the_original(golden: dict) -> None:
