@@ -12,7 +12,8 @@ tasks of a compositional split are group `expert`) and its zero-shot tasks (grou
 
     <run_dir>/eval/
         episodes.csv   one row per task × episode, appended and flushed after every round
-        settings.json  what the rows depend on; a restart with other settings is refused
+        settings.json  what the rows depend on (seed, horizon, policy, MuJoCo version); a restart
+                       with other settings is refused
         summary.json   per group: mean over tasks of the per-task mean return and success
         videos/<Task>.gif   with eval.video=true: episode 0, every eval.video_every-th step
 
@@ -28,6 +29,7 @@ import os
 import pickle
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
+from importlib import metadata
 from pathlib import Path
 from typing import Any, Final, Protocol
 
@@ -357,6 +359,7 @@ def run_eval(cfg: Any, *, progress: bool = True) -> EvalResult:
         "horizon": cfg.env.horizon,
         "task_id_obs": cfg.env.task_id_obs,
         "policy_sha256": sha256_file(directory / "policy.pt"),
+        "mujoco": metadata.version("mujoco"),  # contacts, hence returns, depend on it
     }
     rows = _prepare_eval_dir(out, settings)
     if opts.video:

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import csv
 import io
+import json
 import math
 import os
 import re
@@ -35,6 +36,7 @@ ALGO_NAMES = {"bc": "BC", "iql": "IQL", "cp_bc": "CP-BC", "cp_iql": "CP-IQL"}
 DATASET_ORDER = ("expert", "medium", "medium-replay", "warmstart", "random")
 SAMPLING_ORDER = ("uniform", "compositional", "restricted", "smallscale", "custom")
 EPISODES = Path("eval") / "episodes.csv"
+SETTINGS = Path("eval") / "settings.json"
 CAPTION = (
     "Mean ± std over seeds (population std, ddof=0). Train: train and expert tasks; "
     "Test: zero-shot tasks. Per seed: mean over each task's episodes, then over tasks."
@@ -117,6 +119,7 @@ def _seed_key(seed: str) -> tuple[int, str]:
 def _collect(runs: Path) -> tuple[dict[tuple[str, str, str], list[_Seed]], list[str]]:
     """Evaluated seeds by (dataset, sampling, algo) labels, and the runs that cannot count."""
     groups: dict[tuple[str, str, str], list[_Seed]] = defaultdict(list)
+    mujoco: dict[str, list[str]] = defaultdict(list)  # version -> runs evaluated on it
     problems = []
     for directory in sorted(c.parent for c in runs.rglob("config.yaml") if c.is_file()):
         match = _SEED_DIR.fullmatch(directory.name)
@@ -134,9 +137,24 @@ def _collect(runs: Path) -> tuple[dict[tuple[str, str, str], list[_Seed]], list[
         elif (directory / EPISODES).is_file():
             seed = directory.name.removeprefix("seed_")
             groups[dataset, sampling, algo].append(_read_seed(directory / EPISODES, seed))
+            mujoco[_mujoco_version(directory / SETTINGS)].append(where)
         else:
             problems.append(f"unevaluated: {where}")
+    if len(mujoco) > 1:
+        problems.extend(
+            f"evaluated on MuJoCo {version} (contacts differ between versions): "
+            f"{len(where)} run(s): {', '.join(where)}"
+            for version, where in sorted(mujoco.items())
+        )
     return groups, problems
+
+
+def _mujoco_version(settings: Path) -> str:
+    """The MuJoCo version an evaluation ran on ('unknown' when its settings.json does not say)."""
+    try:
+        return str(json.loads(settings.read_text())["mujoco"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return "unknown"
 
 
 def _order(known: tuple[str, ...], name: str) -> tuple[int, str]:

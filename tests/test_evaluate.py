@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import importlib.metadata
 import json
 import os
 import shutil
@@ -166,6 +167,8 @@ def test_run_eval_writes_episodes_and_a_summary(evaluated) -> None:
         "run": str(run), "episodes": 2, "seed": 3, "reset_on_terminate": True,
     }  # fmt: skip
     assert list(summary["groups"]) == ["train", "expert", "test"]
+    settings = json.loads((run / "eval" / "settings.json").read_text())
+    assert settings["mujoco"] == importlib.metadata.version("mujoco")
     for group, stats in summary["groups"].items():
         mine = [r for r in rows if r["group"] == group]
         assert stats["tasks"] == 1 and stats["episodes"] == 2

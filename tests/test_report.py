@@ -146,6 +146,24 @@ def test_numbers_rows_and_missing_runs(runs: Path) -> None:
     assert (runs / "report" / "missing.txt").read_text() == "\n".join(result.missing) + "\n"
 
 
+def test_runs_evaluated_on_different_mujoco_versions_are_flagged(runs: Path) -> None:
+    for where in ("expert/uniform/bc/seed_0", "expert/uniform/bc/seed_1"):
+        (runs / where / "eval" / "settings.json").write_text('{"mujoco": "3.3.7"}')
+    (runs / "medium/uniform/iql/seed_0/eval/settings.json").write_text('{"mujoco": "3.9.0"}')
+    flagged = [m for m in run_report(compose("report", [f"paths.runs={runs}"])).missing
+               if "MuJoCo" in m]  # fmt: skip
+    assert flagged[0] == (
+        "evaluated on MuJoCo 3.3.7 (contacts differ between versions): 2 run(s): "
+        "expert/uniform/bc/seed_0, expert/uniform/bc/seed_1"
+    )
+    assert flagged[1].startswith(
+        "evaluated on MuJoCo 3.9.0 (contacts differ between versions): 1 run(s): medium/uniform/iql/seed_0"
+    )
+    assert flagged[2].startswith(
+        "evaluated on MuJoCo unknown (contacts differ between versions): 5 run(s): "
+    )
+
+
 def test_files_hold_the_cells(runs: Path, tmp_path: Path) -> None:
     out = tmp_path / "tables"
     result = run_report(compose("report", [f"out={out}"]), runs_dir=runs)

@@ -10,8 +10,10 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
+import functools
 import hashlib
 import os
+import sys
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -37,6 +39,9 @@ BIN2_POS: Final = {
 SHELF_POS: Final = (0.1, 0.33, 0.8)
 ARENA_MEMORY: Final = "16M"  # MuJoCo's per-MjData arena for contacts and constraints
 TRASHCAN_POS: Final = (0.1, 0.18, 0.825)
+# The MuJoCo release whose contacts are the original benchmark's (2.3.7's): box-box depths as
+# 2.3.7 computed them; 3.9 reports twice the overlap, so grasps and drops differ (README).
+ORIGINAL_CONTACTS_MUJOCO: Final = "3.3.7"
 # Hand bodies whose place in their last link robosuite 1.5 changed (spec §8.8): the original
 # benchmark's value, so that grip site, grasps and the published data's geometry agree.
 ORIGINAL_HAND_POS: Final = {"Kinova3": "0 0 -0.065"}  # robosuite 1.5: "0 0 -0.0615"
@@ -357,6 +362,19 @@ def _xml_file(name: str, text: str) -> str:
     return str(path)
 
 
+@functools.cache
+def warn_if_other_mujoco(version: str) -> None:
+    """One line on stderr, once per process, when MuJoCo is not the release the project pins."""
+    if version != ORIGINAL_CONTACTS_MUJOCO:
+        print(
+            f"warning: MuJoCo {version} is installed, not {ORIGINAL_CONTACTS_MUJOCO}: "
+            "contacts differ from the original benchmark's (grasps, carries and drops of the "
+            f"published data); pip install mujoco=={ORIGINAL_CONTACTS_MUJOCO}",
+            file=sys.stderr,
+            flush=True,
+        )
+
+
 def compile_task(task: Task) -> tuple[Any, dict[str, Any]]:
     """Assemble and compile the MuJoCo model of `task`.
 
@@ -371,6 +389,7 @@ def compile_task(task: Task) -> tuple[Any, dict[str, Any]]:
     from robosuite.models.robots import create_robot
     from robosuite.models.tasks import ManipulationTask
 
+    warn_if_other_mujoco(mujoco.__version__)
     robot = create_robot(task.robot, idn=0)
     if task.robot in ORIGINAL_HAND_POS:
         hand = robot.worldbody.find(f".//body[@name='{robot.eef_name['right']}']")

@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 
 from compo_offline.envs import make
+from compo_offline.envs.models import warn_if_other_mujoco
 from compo_offline.tasks import observation_layout
 
 pytestmark = pytest.mark.sim
@@ -57,3 +58,15 @@ def test_replayed_grasp_follows_the_original(episode: dict) -> None:
     first_success = 1 + rewards.index(1.0)
     assert first_success == episode["first_success_step"]
     assert sum(rewards) == pytest.approx(episode["return"], abs=1e-4)
+
+
+def test_another_mujoco_gets_one_warning_line_per_process(capsys: pytest.CaptureFixture) -> None:
+    warn_if_other_mujoco.cache_clear()
+    warn_if_other_mujoco("3.3.7")
+    assert capsys.readouterr().err == ""
+    warn_if_other_mujoco("3.9.0")
+    warn_if_other_mujoco("3.9.0")
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1
+    assert "MuJoCo 3.9.0 is installed, not 3.3.7" in err
+    assert "contacts differ from the original benchmark's" in err
