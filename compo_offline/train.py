@@ -265,9 +265,9 @@ def run_train(cfg: Any, *, resume: bool = False, progress: bool = True) -> Train
     opts = cfg.train
     split = resolve_split(cfg)
     directory = run_dir(cfg)
-    compositional = cfg.split is None and canonical_family(cfg.sampling.name) == "compositional"
-    expert = list(split.expert or ()) if compositional else []
-    expert_dataset = cfg.sampling.expert_dataset if compositional else cfg.dataset.name
+    # Any split with an `expert` list is the compositional mix, a published file included.
+    expert = list(split.expert or ())
+    expert_dataset = (cfg.sampling.expert_dataset or "expert") if expert else cfg.dataset.name
     missing = []
     for task in split.train:
         dataset = expert_dataset if task in expert else cfg.dataset.name

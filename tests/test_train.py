@@ -180,3 +180,21 @@ def test_ctrl_c_saves_a_checkpoint(
     assert state["step"] == 7
     monkeypatch.setattr(BC, "update", update)
     assert run_train(cfg, resume=True, progress=False).steps == 20
+
+
+def test_a_split_file_with_expert_tasks_trains_on_the_compositional_mix(
+    data_root: Path, tmp_path: Path
+) -> None:
+    from tests.data.synthetic_data import RUN_TASKS, write_task
+
+    # the expert task has only expert data, the other train task only warmstart data
+    write_task(data_root, "warmstart", RUN_TASKS[1], count=4, first_seed=50)
+    path = tmp_path / "published.json"
+    train, test = [t.to_list() for t in RUN_TASKS[:2]], [RUN_TASKS[2].to_list()]
+    path.write_text(json.dumps({"train": train, "test": test, "expert": train[:1]}))
+    cfg = config(data_root, tmp_path, path, "dataset=warmstart", "sampling=compositional",
+                 "train.steps=3")  # fmt: skip
+    result = run_train(cfg, progress=False)
+    assert result.steps == 3
+    saved = json.loads((result.run_dir / "split.json").read_text())
+    assert saved["expert"] == train[:1]
