@@ -190,9 +190,18 @@ def train(
         _sweep("train", args, resume=resume)
         return
     from compo_offline.config import compose
-    from compo_offline.train import run_train
+    from compo_offline.train import TrainingInterrupted, run_dir, run_train
 
-    result = run_train(compose("train", args), resume=resume)
+    cfg = compose("train", args)
+    try:
+        result = run_train(cfg, resume=resume)
+    except TrainingInterrupted as stopped:
+        typer.echo(
+            f"{stopped.signal_name}: stopped after update {stopped.step}; checkpoint saved in "
+            f"{run_dir(cfg)}; --resume continues",
+            err=True,
+        )
+        raise typer.Exit(130 if stopped.signal_name == "SIGINT" else 143) from None
     losses = ", ".join(f"{k} {v:.4g}" for k, v in result.final_losses.items())
     typer.echo(
         f"trained {result.steps} updates ({losses or 'already complete'}) in {result.run_dir}"

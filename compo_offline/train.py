@@ -9,7 +9,9 @@ function of the config:
         config.yaml  split.json  meta.json  metrics.csv  checkpoint.pt  policy.pt
 
 Checkpoints hold the networks, optimisers, target networks, the sampler's and torch's RNG states
-and the step, so `resume=True` continues bit for bit (on CPU). Ctrl-C saves a checkpoint.
+and the step, so `resume=True` continues bit for bit (on CPU). Ctrl-C (SIGINT) and SIGTERM (what
+Slurm sends before a time limit) finish the update in progress, save a checkpoint and stop; a
+second signal stops at once, and a resume starts from the last checkpoint saved.
 """
 
 from __future__ import annotations
@@ -18,9 +20,12 @@ import csv
 import json
 import math
 import platform
+import signal
 import subprocess
+import threading
 import time
-from contextlib import nullcontext
+from collections.abc import Iterator
+from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass
 from importlib import metadata
 from pathlib import Path
@@ -45,6 +50,15 @@ METRICS = "metrics.csv"
 
 class TrainingError(UserError):
     """A run that cannot start or continue: existing run, changed config, diverged losses."""
+
+
+class TrainingInterrupted(KeyboardInterrupt):
+    """SIGINT or SIGTERM stopped a run after a whole update; its checkpoint is saved."""
+
+    def __init__(self, signal_name: str, step: int) -> None:
+        super().__init__(f"{signal_name}: stopped after update {step}, checkpoint saved")
+        self.signal_name = signal_name
+        self.step = step
 
 
 @dataclass(frozen=True)
@@ -242,6 +256,45 @@ class _Evaluator:
 # --- training ------------------------------------------------------------------------------------
 
 
+class _StopRequest:
+    """The signal that asked the run to stop, if any (set by the handler, read between updates)."""
+
+    def __init__(self) -> None:
+        self.signal_name: str | None = None
+
+
+@contextmanager
+def _stop_between_updates() -> Iterator[_StopRequest]:
+    """Turn SIGINT and SIGTERM into a request the loop honours after a whole update.
+
+    An interrupt landing inside an update would leave the sampler, optimisers and networks at
+    different steps, and a checkpoint of that state could not resume bit for bit. The first
+    signal restores the previous handlers, so a second one stops at once (without a checkpoint).
+    Outside the main thread signals cannot be caught; there the defaults stay.
+    """
+    request = _StopRequest()
+    if threading.current_thread() is not threading.main_thread():
+        yield request
+        return
+    caught = (signal.SIGINT, signal.SIGTERM)
+    previous = {sig: signal.getsignal(sig) for sig in caught}
+
+    def restore() -> None:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+    def handler(signum: int, _frame: Any) -> None:
+        request.signal_name = signal.Signals(signum).name
+        restore()
+
+    for sig in caught:
+        signal.signal(sig, handler)
+    try:
+        yield request
+    finally:
+        restore()
+
+
 def _to_tensors(batch: Any, device: torch.device) -> TensorBatch:
     def tensor(x: np.ndarray, column: bool = False) -> torch.Tensor:
         t = torch.from_numpy(x).to(device, non_blocking=True).float()
@@ -314,41 +367,43 @@ def run_train(cfg: Any, *, resume: bool = False, progress: bool = True) -> Train
     losses: dict[str, float] = {}
     bar = tqdm(total=opts.steps, initial=step, disable=not progress, unit="upd", dynamic_ncols=True)
     window_start, window_steps = time.perf_counter(), 0
-    try:
-        while step < opts.steps:
-            with autocast:
-                losses = agent.update(_to_tensors(sampler.sample(), device))
-            bad = {k: v for k, v in losses.items() if not math.isfinite(v)}
-            if bad:
-                raise TrainingError(
-                    f"training diverged at step {step + 1}: "
-                    + ", ".join(f"{k} = {v}" for k, v in bad.items())
-                    + f"; the last good checkpoint is kept in {directory / CHECKPOINT}"
-                )
-            step += 1
-            window_steps += 1
-            bar.update(1)
-            if metrics is None:
-                keys = [*losses, *(_Evaluator.KEYS if evaluator else ())]
-                metrics = MetricsLog(directory / METRICS, keys, step - 1 if resume else 0)
-            if evaluator is not None and step % opts.eval_every == 0:
-                losses = {**losses, **evaluator.evaluate(step)}
-            if step % opts.log_every == 0 or step == opts.steps:
-                rate = window_steps / max(time.perf_counter() - window_start, 1e-9)
-                metrics.write(step, losses, rate)
-                bar.set_postfix(
-                    {**{k: f"{v:.4g}" for k, v in losses.items()}, "upd/s": f"{rate:.1f}"}
-                )
-                window_start, window_steps = time.perf_counter(), 0
-            if step % opts.checkpoint_every == 0:
-                _save_checkpoint(directory, agent, sampler, step)
-    except KeyboardInterrupt:
-        _save_checkpoint(directory, agent, sampler, step)
-        raise
-    finally:
-        bar.close()
-        if evaluator is not None:
-            evaluator.close()
+    # A KeyboardInterrupt inside an update (a second Ctrl-C) saves nothing: its state is torn.
+    with _stop_between_updates() as stop:
+        try:
+            while step < opts.steps:
+                with autocast:
+                    losses = agent.update(_to_tensors(sampler.sample(), device))
+                bad = {k: v for k, v in losses.items() if not math.isfinite(v)}
+                if bad:
+                    raise TrainingError(
+                        f"training diverged at step {step + 1}: "
+                        + ", ".join(f"{k} = {v}" for k, v in bad.items())
+                        + f"; the last good checkpoint is kept in {directory / CHECKPOINT}"
+                    )
+                step += 1
+                window_steps += 1
+                bar.update(1)
+                if metrics is None:
+                    keys = [*losses, *(_Evaluator.KEYS if evaluator else ())]
+                    metrics = MetricsLog(directory / METRICS, keys, step - 1 if resume else 0)
+                if evaluator is not None and step % opts.eval_every == 0:
+                    losses = {**losses, **evaluator.evaluate(step)}
+                if step % opts.log_every == 0 or step == opts.steps:
+                    rate = window_steps / max(time.perf_counter() - window_start, 1e-9)
+                    metrics.write(step, losses, rate)
+                    bar.set_postfix(
+                        {**{k: f"{v:.4g}" for k, v in losses.items()}, "upd/s": f"{rate:.1f}"}
+                    )
+                    window_start, window_steps = time.perf_counter(), 0
+                if stop.signal_name and step < opts.steps:
+                    _save_checkpoint(directory, agent, sampler, step)
+                    raise TrainingInterrupted(stop.signal_name, step)
+                if step % opts.checkpoint_every == 0:
+                    _save_checkpoint(directory, agent, sampler, step)
+        finally:
+            bar.close()
+            if evaluator is not None:
+                evaluator.close()
     _save_checkpoint(directory, agent, sampler, step)
     _save_policy(directory, cfg, agent)
     return TrainResult(directory, step, losses)

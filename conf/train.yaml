@@ -10,7 +10,7 @@ train:
   batch_per_task: 256        # batch = #train tasks (expert tasks included) × this
   balanced: false            # true: the same number of rows from every task in each batch
   log_every: 1000            # updates between metrics.csv rows
-  checkpoint_every: 10000    # updates between checkpoints (also at the end and on Ctrl-C)
+  checkpoint_every: 10000    # updates between checkpoints (also at the end, Ctrl-C, SIGTERM)
   eval_every: null           # updates between online rollouts (eval_return, eval_success)
   eval_tasks: 4              # first train tasks rolled out, one window of env.horizon each
   obs_dtype: float32         # float16 halves the observations' memory

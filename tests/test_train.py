@@ -158,28 +158,72 @@ def test_eval_every_logs_online_return_and_success(
     )
 
 
-def test_ctrl_c_saves_a_checkpoint(
-    data_root: Path, split_file: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+# Trains in a child process; the 8th update sends the process a signal after its batch is drawn.
+_SIGNAL_CHILD = """
+import os, signal, sys
+from compo_offline.algos import IQL
+from compo_offline.config import compose
+from compo_offline.train import run_train
+
+update, calls = IQL.update, [0]
+def signalled(self, batch):
+    calls[0] += 1
+    if calls[0] == 8:
+        os.kill(os.getpid(), getattr(signal, sys.argv[1]))
+    return update(self, batch)
+IQL.update = signalled
+try:
+    run_train(compose("train", sys.argv[2:]), progress=False)
+except KeyboardInterrupt as stopped:
+    sys.exit(f"stopped: {stopped}")
+"""
+
+
+@pytest.mark.parametrize("name", ["SIGINT", "SIGTERM"])
+def test_a_signal_saves_the_whole_update_and_resumes_bit_for_bit(
+    data_root: Path, split_file: Path, tmp_path: Path, name: str
 ) -> None:
-    from compo_offline.algos import BC
+    import os
+    import subprocess
+    import sys
 
-    calls = {"n": 0}
-    update = BC.update
+    common = ["algo=iql", "train.steps=20"]
+    once = run_train(config(data_root, tmp_path / "once", split_file, *common), progress=False)
+    cfg = config(data_root, tmp_path / "stopped", split_file, *common)
+    overrides = [f"data.root={data_root}", f"paths.runs={tmp_path / 'stopped'}",
+                 f"split={split_file}", "train.batch_per_task=16", "train.log_every=5",
+                 "train.checkpoint_every=10", *common]  # fmt: skip
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parent.parent)}
+    child = subprocess.run(
+        [sys.executable, "-c", _SIGNAL_CHILD, name, *overrides],
+        capture_output=True, text=True, env=env, timeout=120, check=False,
+    )  # fmt: skip
+    assert child.returncode == 1, child.stderr
+    assert torch.load(run_dir(cfg) / "checkpoint.pt", weights_only=True)["step"] == 8
+    assert f"stopped: {name}: stopped after update 8" in child.stderr
+    resumed = run_train(cfg, resume=True, progress=False)
+    a, b = _agent_state(once.run_dir), _agent_state(resumed.run_dir)
+    assert a.keys() == b.keys()
+    for key in a:
+        for tensor_key, value in _tensors(a[key]):
+            assert torch.equal(value, dict(_tensors(b[key]))[tensor_key]), (key, tensor_key)
+    losses = [{k: v for k, v in r.items() if k != "updates_per_s"} for r in _metrics(once.run_dir)]
+    assert losses == [
+        {k: v for k, v in r.items() if k != "updates_per_s"} for r in _metrics(resumed.run_dir)
+    ]
 
-    def interrupted(self, batch):
-        calls["n"] += 1
-        if calls["n"] == 8:
-            raise KeyboardInterrupt
-        return update(self, batch)
 
-    monkeypatch.setattr(BC, "update", interrupted)
-    cfg = config(data_root, tmp_path, split_file, "train.steps=20")
-    with pytest.raises(KeyboardInterrupt):
-        run_train(cfg, progress=False)
-    state = torch.load(run_dir(cfg) / "checkpoint.pt", weights_only=True)
-    assert state["step"] == 7
-    monkeypatch.setattr(BC, "update", update)
-    assert run_train(cfg, resume=True, progress=False).steps == 20
+def _tensors(state: object, prefix: str = ""):
+    if isinstance(state, dict):
+        for key, value in state.items():
+            yield from _tensors(value, f"{prefix}{key}.")
+    elif isinstance(state, torch.Tensor):
+        yield prefix, state
+
+
+def _metrics(directory: Path) -> list[dict[str, str]]:
+    with (directory / "metrics.csv").open() as f:
+        return list(csv.DictReader(f))
 
 
 def test_a_split_file_with_expert_tasks_trains_on_the_compositional_mix(
