@@ -379,12 +379,20 @@ def _collect_in_processes(
 ) -> None:
     """One task per worker process at a time (`workers=`); a bar over the tasks."""
     import multiprocessing as mp
+    import os
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
     from tqdm import tqdm
 
+    from compo_offline.procs import exit_with_parent
+
     context = mp.get_context("spawn")  # MuJoCo is not fork-safe
-    with ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
+    with ProcessPoolExecutor(
+        max_workers=workers,
+        mp_context=context,
+        initializer=exit_with_parent,
+        initargs=(os.getpid(),),
+    ) as pool:
         futures = [pool.submit(function, *args, progress=False) for function, args in jobs]
         for future in tqdm(
             as_completed(futures), total=len(futures), unit="task", disable=not progress

@@ -37,6 +37,7 @@ from compo_offline.data.format import (
 )
 from compo_offline.data.layout import canonical_dataset, task_dir
 from compo_offline.io import atomic_write_text, sha256_file
+from compo_offline.procs import parent_alive
 from compo_offline.tasks import Task
 
 WRITER_FORMAT: Final = 1
@@ -283,6 +284,8 @@ class DatasetWriter:
             "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
             "sha256": sha256_file(assembled),
         }
+        if not parent_alive():  # a worker whose collection was killed commits nothing
+            raise DatasetError(f"the collection of {self.path} was stopped; not committed")
         atomic_write_text(self.folder / META_FILE, json.dumps(meta, indent=2) + "\n")
         os.replace(assembled, self.path)  # the commit point
         shutil.rmtree(self._partial)

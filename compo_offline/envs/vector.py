@@ -18,7 +18,8 @@ Design choices:
 - Failures never hang: the parent waits on the pipes and on the process sentinels together, so
   an exception in an env, a dead worker or a silent one (see `timeout`) raises `WorkerError`
   naming the tasks, and the pool is closed. Workers ignore SIGINT, so Ctrl-C reaches only the
-  parent, which terminates them.
+  parent, which terminates them; a parent that dies any other way takes them with it
+  (`procs.exit_with_parent`).
 
 The infos are a list of dicts, one per env, rather than Gymnasium's dict of arrays, so this is
 not a `gymnasium.vector.VectorEnv`.
@@ -47,6 +48,7 @@ import numpy.typing as npt
 from gymnasium.spaces import Box
 
 from compo_offline.errors import UserError
+from compo_offline.procs import exit_with_parent
 from compo_offline.tasks import Task
 
 EnvFn = Callable[..., gymnasium.Env]
@@ -173,7 +175,11 @@ class VectorEnv:
                 parent_conn, child_conn = ctx.Pipe()
                 proc = ctx.Process(
                     target=_worker,
-                    args=(child_conn, _EnvGroup(self._tasks[lo:hi], env_fn, env_kwargs, autoreset)),
+                    args=(
+                        child_conn,
+                        _EnvGroup(self._tasks[lo:hi], env_fn, env_kwargs, autoreset),
+                        os.getpid(),
+                    ),
                     name=f"VectorEnv-{w}",
                     daemon=True,
                 )
@@ -541,8 +547,9 @@ class _EnvGroup:
         return np.stack(obs).astype(self.envs[0].observation_space.dtype, copy=False)
 
 
-def _worker(conn: Connection, group: _EnvGroup) -> None:
+def _worker(conn: Connection, group: _EnvGroup, parent: int) -> None:
     """Serve the parent's commands for one group of envs until told to close."""
+    exit_with_parent(parent)  # a busy worker never notices the closed pipe
     # Ctrl-C reaches the whole process group; the parent decides when workers stop.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     handlers: dict[str, Callable[[Any], Any]] = {
