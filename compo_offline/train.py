@@ -38,10 +38,10 @@ from omegaconf import DictConfig, OmegaConf
 from compo_offline.algos import TensorBatch, algo_label, build_algorithm
 from compo_offline.config import differences, to_yaml
 from compo_offline.errors import UserError
-from compo_offline.io import atomic_write_text
+from compo_offline.io import FolderLock, atomic_write_text
 from compo_offline.resources import splits_dir
 from compo_offline.splits import Split, canonical_family, find_split_file, load_task_list
-from compo_offline.tasks import ACTION_DIM, OBS_DIM
+from compo_offline.tasks import ACTION_DIM, OBS_DIM, Task
 
 CHECKPOINT = "checkpoint.pt"
 POLICY = "policy.pt"
@@ -311,11 +311,8 @@ def _to_tensors(batch: Any, device: torch.device) -> TensorBatch:
 
 def run_train(cfg: Any, *, resume: bool = False, progress: bool = True) -> TrainResult:
     """Train the configured agent; see the module docstring for what the run directory holds."""
-    from tqdm import tqdm
+    from compo_offline.data import find_task_file
 
-    from compo_offline.data import Sampler, find_task_file, load_tasks
-
-    opts = cfg.train
     split = resolve_split(cfg)
     directory = run_dir(cfg)
     # Any split with an `expert` list is the compositional mix, a published file included.
@@ -335,8 +332,25 @@ def run_train(cfg: Any, *, resume: bool = False, progress: bool = True) -> Train
         )
     if resume and not (directory / CHECKPOINT).exists():
         raise TrainingError(f"nothing to resume: no {CHECKPOINT} in {directory}")
-    _prepare_run_dir(cfg, directory, split, resume)
+    with FolderLock(directory, "run directory"):  # one process trains a run at a time
+        return _train(cfg, split, directory, expert, expert_dataset, resume, progress)
 
+
+def _train(
+    cfg: Any,
+    split: Split,
+    directory: Path,
+    expert: list[Task],
+    expert_dataset: str,
+    resume: bool,
+    progress: bool,
+) -> TrainResult:
+    from tqdm import tqdm
+
+    from compo_offline.data import Sampler, load_tasks
+
+    opts = cfg.train
+    _prepare_run_dir(cfg, directory, split, resume)
     if opts.threads is not None:
         torch.set_num_threads(opts.threads)
     replay = load_tasks(

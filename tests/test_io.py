@@ -37,3 +37,14 @@ def test_a_failed_write_keeps_the_old_file_and_leaves_no_temporary(
         atomic_write_text(path, "new")
     assert path.read_text() == "old"
     assert [p.name for p in tmp_path.iterdir()] == ["a.json"]
+
+
+def test_a_folder_lock_refuses_a_second_holder_and_names_the_first(tmp_path: Path) -> None:
+    from compo_offline.io import FolderInUse, FolderLock
+
+    with (
+        FolderLock(tmp_path / "run", "run directory"),
+        pytest.raises(FolderInUse, match=rf"run directory .*run is in use .*pid {os.getpid()}"),
+    ):
+        FolderLock(tmp_path / "run", "run directory")
+    FolderLock(tmp_path / "run", "run directory").release()  # free again once released

@@ -242,3 +242,27 @@ def test_a_split_file_with_expert_tasks_trains_on_the_compositional_mix(
     assert result.steps == 3
     saved = json.loads((result.run_dir / "split.json").read_text())
     assert saved["expert"] == train[:1]
+
+
+def test_a_second_process_on_a_run_directory_is_refused(
+    data_root: Path, split_file: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import os
+
+    from compo_offline.algos import BC
+    from compo_offline.errors import UserError
+
+    cfg = config(data_root, tmp_path, split_file, "train.steps=4", "train.checkpoint_every=1")
+    update, calls, refused = BC.update, [0], []
+
+    def with_a_second_writer(self, batch):
+        calls[0] += 1
+        if calls[0] == 2:  # after the first checkpoint, a second process resumes the same run
+            with pytest.raises(UserError) as err:
+                run_train(cfg, resume=True, progress=False)
+            refused.append(str(err.value))
+        return update(self, batch)
+
+    monkeypatch.setattr(BC, "update", with_a_second_writer)
+    run_train(cfg, progress=False)
+    assert refused and f"is in use by another compo process (pid {os.getpid()})" in refused[0]

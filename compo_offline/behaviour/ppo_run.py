@@ -45,7 +45,7 @@ from compo_offline.config import differences
 from compo_offline.data import DatasetWriter
 from compo_offline.data.layout import task_dir
 from compo_offline.errors import UserError
-from compo_offline.io import atomic_write_text
+from compo_offline.io import FolderLock, atomic_write_text
 from compo_offline.tasks import ACTION_DIM, OBS_DIM, Task, all_tasks
 
 CONFIG: Final = "config.yaml"
@@ -310,6 +310,10 @@ class PPORun:
 
     def train(self, *, progress: bool = True) -> Path:
         """Train until `behaviour.steps` or every target (resuming a checkpoint); the run dir."""
+        with FolderLock(self.dir, "PPO run directory"):  # one process trains a run at a time
+            return self._train(progress)
+
+    def _train(self, progress: bool) -> Path:
         from tqdm import tqdm
 
         from compo_offline.envs import VectorEnv

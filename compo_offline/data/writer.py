@@ -36,7 +36,7 @@ from compo_offline.data.format import (
     row_shape,
 )
 from compo_offline.data.layout import canonical_dataset, task_dir
-from compo_offline.io import atomic_write_text, sha256_file
+from compo_offline.io import FolderLock, atomic_write_text, sha256_file
 from compo_offline.procs import parent_alive
 from compo_offline.tasks import Task
 
@@ -110,15 +110,23 @@ class DatasetWriter:
             "policy": _plain(policy),
             "config": _plain(config),
         }
-        if self.path.exists():
-            shutil.rmtree(self._partial, ignore_errors=True)  # left by a kill after the commit
-            raise DatasetError(f"{self.path} is already complete; delete it to collect again")
-        resume = self._has_progress() and not fresh  # fresh: discard an unfinished partial
-        self.rows, self.episodes = self._resume() if resume else self._start()
-        self._files: dict[str, IO[bytes]] = {
-            key: open(self._raw(key), "ab")  # noqa: SIM115 (closed by close())
-            for key in STORED_KEYS
-        }
+        self._files: dict[str, IO[bytes]] = {}
+        # one writer per task folder: a second one would interleave its rows with ours
+        self._lock = FolderLock(self.folder, f"the task folder of {self.task} ({self.dataset})")
+        try:
+            if self.path.exists():
+                shutil.rmtree(self._partial, ignore_errors=True)  # left by a kill after the commit
+                self._lock.release(remove=True)
+                raise DatasetError(f"{self.path} is already complete; delete it to collect again")
+            resume = self._has_progress() and not fresh  # fresh: discard an unfinished partial
+            self.rows, self.episodes = self._resume() if resume else self._start()
+            self._files = {
+                key: open(self._raw(key), "ab")  # noqa: SIM115 (closed by close())
+                for key in STORED_KEYS
+            }
+        except BaseException:
+            self.close()
+            raise
 
     def _raw(self, key: str) -> Path:
         return self._partial / f"{key}.raw"
@@ -166,7 +174,11 @@ class DatasetWriter:
         self.close()
 
     def close(self) -> None:
-        """Close the raw files (an unfinished task stays resumable)."""
+        """Close the raw files and release the folder (an unfinished task stays resumable)."""
+        self._close_raw()
+        self._lock.release()
+
+    def _close_raw(self) -> None:
         for f in self._files.values():
             f.close()
 
@@ -243,7 +255,7 @@ class DatasetWriter:
         """Assemble `data.hdf5` and `meta.json`, rename into place and return the file's path."""
         if not self.episodes:
             raise ValueError(f"no episodes were written for {self.task}")
-        self.close()
+        self._close_raw()
         assembled = self._partial / DATA_FILE
         gzip = self._setup["compression"] == "gzip"
         with h5py.File(assembled, "w") as f:
@@ -289,4 +301,5 @@ class DatasetWriter:
         atomic_write_text(self.folder / META_FILE, json.dumps(meta, indent=2) + "\n")
         os.replace(assembled, self.path)  # the commit point
         shutil.rmtree(self._partial)
+        self._lock.release(remove=True)  # the folder holds data.hdf5 and meta.json only
         return self.path

@@ -18,6 +18,7 @@ from write_until_killed import STEPS
 
 from compo_offline.data import DatasetError, DatasetWriter, load_tasks, task_dir
 from compo_offline.data.writer import PARTIAL, PROGRESS, _row_bytes, package_versions
+from compo_offline.errors import UserError
 from compo_offline.io import sha256_file
 from compo_offline.tasks import Task
 
@@ -180,3 +181,14 @@ def test_a_killed_writer_leaves_no_complete_file_and_resumes(tmp_path: Path) -> 
     for key, value in expected.items():
         np.testing.assert_array_equal(stored[key], value, err_msg=key)
     assert sorted(os.listdir(path.parent)) == ["data.hdf5", "meta.json"]
+
+
+def test_a_second_writer_of_one_task_is_refused_naming_the_first(tmp_path: Path) -> None:
+    task = Task.parse("IIWA_Box_None_Push")
+    first = DatasetWriter(tmp_path, "expert", task, policy=POLICY, config=CONFIG)
+    with pytest.raises(UserError, match=rf"task folder of {task} .* in use .*pid {os.getpid()}"):
+        DatasetWriter(tmp_path, "expert", task, policy=POLICY, config=CONFIG, fresh=True)
+    first.add_episode(**episode(task, seed=1))
+    first.finish()  # releases the folder
+    with pytest.raises(DatasetError, match="already complete"):
+        DatasetWriter(tmp_path, "expert", task, policy=POLICY, config=CONFIG)
