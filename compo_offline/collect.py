@@ -19,7 +19,6 @@ duplicated. The PPO run itself resumes from its checkpoint and is reused by the 
 
 from __future__ import annotations
 
-import shutil
 import sys
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -29,6 +28,7 @@ from typing import Any, Final
 import numpy as np
 
 from compo_offline.errors import UserError
+from compo_offline.io import DiskFull, check_free_space
 from compo_offline.splits import load_task_list
 from compo_offline.tasks import ACTION_DIM, OBS_DIM, Task, all_tasks, parse_tasks
 
@@ -117,12 +117,7 @@ def shard_tasks(tasks: list[Task], shard: int, shards: int) -> list[Task]:
 def check_free_disk(root: Path, rows: int) -> None:
     """Stop before writing when the projected size (~0.4 GB per 1M rows) does not fit."""
     root.mkdir(parents=True, exist_ok=True)
-    needed, free = rows * BYTES_PER_ROW, shutil.disk_usage(root).free
-    if needed > free:
-        raise CollectionError(
-            f"not enough free disk under {root}: {rows:,} rows need about {needed / 1e9:.1f} GB, "
-            f"{free / 1e9:.1f} GB is free"
-        )
+    check_free_space(root, rows * BYTES_PER_ROW, f"{rows:,} rows")
 
 
 def _config_dict(node: Any) -> dict[str, Any]:
@@ -157,9 +152,13 @@ def _record_task(
         cfg.data.root, cfg.dataset.name, task, policy=policy, config=config, fresh=True
     ) as writer:
         recorder = _Recorder(writer, bar)
-        drive(env, recorder)
-        recorder.finish()
-        path = writer.finish()
+        try:
+            drive(env, recorder)
+            recorder.finish()
+            path = writer.finish()
+        except DiskFull:
+            writer.discard()  # a task collected again starts over (fresh): nothing to keep
+            raise
     bar.close()
     env.close()
     return path

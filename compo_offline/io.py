@@ -2,9 +2,13 @@
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import os
+import shutil
 import tempfile
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Final
 
@@ -13,23 +17,76 @@ from compo_offline.errors import UserError
 LOCK_FILE: Final = ".lock"
 
 
+class DiskFull(UserError):
+    """A write failed, or would fail, for lack of disk space; nothing half-written is left."""
+
+
+_NO_SPACE: Final = (errno.ENOSPC, errno.EDQUOT)
+
+
+def format_size(size: float) -> str:
+    """Bytes as `12.3 GB`, or `45.6 MB` below a gigabyte."""
+    return f"{size / 1e9:.1f} GB" if size >= 1e9 else f"{size / 1e6:.1f} MB"
+
+
+def free_bytes(path: str | os.PathLike[str]) -> int:
+    """Free bytes on the file system of `path` (of its nearest existing parent)."""
+    folder = Path(path).absolute()
+    while not folder.exists() and folder != folder.parent:
+        folder = folder.parent
+    return shutil.disk_usage(folder).free
+
+
+def check_free_space(path: str | os.PathLike[str], needed: int, what: str) -> None:
+    """Refuse before writing `what` (about `needed` bytes) under `path` if it cannot fit."""
+    free = free_bytes(path)
+    if needed > free:
+        raise DiskFull(
+            f"not enough free disk under {path}: {what} need about {format_size(needed)}, "
+            f"{format_size(free)} is free"
+        )
+
+
+@contextmanager
+def full_disk_reported(path: str | os.PathLike[str]) -> Iterator[None]:
+    """Turn a failed write for lack of space inside the block into one DiskFull line."""
+    try:
+        yield
+    except OSError as err:
+        if err.errno not in _NO_SPACE:
+            raise
+        raise DiskFull(
+            f"no space left on device writing {path}; {format_size(free_bytes(path))} free"
+        ) from None
+
+
 def atomic_write_text(path: str | os.PathLike[str], text: str) -> Path:
     """Write `text` to `path` through a temporary file in the same folder, then rename.
 
     A reader never sees a half-written file: either the old content or the new one.
     """
+    return atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def atomic_write_bytes(path: str | os.PathLike[str], data: bytes | memoryview) -> Path:
+    """`atomic_write_text` for bytes; a full disk is one DiskFull line, the temporary removed."""
     target = Path(path)
     target.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
     try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="\n") as f:
-            f.write(text)
+        with full_disk_reported(target):
+            _write_fd(fd, data)
         os.chmod(tmp, 0o666 & ~_umask())  # mkstemp creates 0600; give the file normal permissions
         os.replace(tmp, target)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
     return target
+
+
+def _write_fd(fd: int, data: bytes | memoryview) -> None:
+    with os.fdopen(fd, "wb") as f:
+        f.write(data)
 
 
 def _umask() -> int:

@@ -17,6 +17,7 @@ second signal stops at once, and a resume starts from the last checkpoint saved.
 from __future__ import annotations
 
 import csv
+import io
 import json
 import math
 import platform
@@ -38,7 +39,7 @@ from omegaconf import DictConfig, OmegaConf
 from compo_offline.algos import TensorBatch, algo_label, build_algorithm
 from compo_offline.config import differences, to_yaml
 from compo_offline.errors import UserError
-from compo_offline.io import FolderLock, atomic_write_text
+from compo_offline.io import FolderLock, atomic_write_bytes, atomic_write_text, full_disk_reported
 from compo_offline.resources import splits_dir
 from compo_offline.splits import Split, canonical_family, find_split_file, load_task_list
 from compo_offline.tasks import ACTION_DIM, OBS_DIM, Task
@@ -195,9 +196,7 @@ def _save_checkpoint(directory: Path, agent: Any, sampler: Any, step: int) -> No
         "sampler_rng": json.dumps(sampler.rng_state()),
         "torch_rng": torch.get_rng_state(),
     }
-    tmp = directory / f".{CHECKPOINT}.tmp"
-    torch.save(state, tmp)
-    tmp.replace(directory / CHECKPOINT)
+    _save(state, directory / CHECKPOINT)
 
 
 def _load_checkpoint(directory: Path, agent: Any, sampler: Any, device: torch.device) -> int:
@@ -215,9 +214,14 @@ def _save_policy(directory: Path, cfg: Any, agent: Any) -> None:
         "action_dim": ACTION_DIM,
         "actor": agent.actor.state_dict(),
     }
-    tmp = directory / f".{POLICY}.tmp"
-    torch.save(state, tmp)
-    tmp.replace(directory / POLICY)
+    _save(state, directory / POLICY)
+
+
+def _save(state: dict[str, Any], path: Path) -> None:
+    """torch.save through memory: a full disk is then one clear error, the temporary removed."""
+    buffer = io.BytesIO()
+    torch.save(state, buffer)
+    atomic_write_bytes(path, buffer.getbuffer())
 
 
 class _Evaluator:
@@ -332,7 +336,8 @@ def run_train(cfg: Any, *, resume: bool = False, progress: bool = True) -> Train
         )
     if resume and not (directory / CHECKPOINT).exists():
         raise TrainingError(f"nothing to resume: no {CHECKPOINT} in {directory}")
-    with FolderLock(directory, "run directory"):  # one process trains a run at a time
+    # one process trains a run at a time; a full disk is one line
+    with FolderLock(directory, "run directory"), full_disk_reported(directory):
         return _train(cfg, split, directory, expert, expert_dataset, resume, progress)
 
 

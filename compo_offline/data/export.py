@@ -31,6 +31,7 @@ from compo_offline.data.format import DatasetError, episode_ends
 from compo_offline.data.layout import canonical_dataset, discover, select
 from compo_offline.data.npy import NpyStream
 from compo_offline.data.replay import Replay, load_tasks
+from compo_offline.io import check_free_space, full_disk_reported
 from compo_offline.tasks import ACTION_DIM, OBS_DIM, Task
 
 FORMATS: Final = ("minari", "npz")
@@ -54,9 +55,13 @@ def run_data_export(
         if not tasks:
             raise DatasetError(f"no {name} data under {root}")
     replay = load_tasks(root, name, tasks)
-    if fmt == "npz":
-        return export_npz(replay, Path(out))
-    return export_minari(replay, Path(out), f"{MINARI_NAMESPACE}/{name}-v0")
+    # HDF5 (Minari) may crash on a full disk rather than raise: check first (uncompressed bound)
+    needed = replay.data_nbytes + (replay.observations.nbytes if fmt == "npz" else 0)
+    check_free_space(out, needed, f"the {fmt} export of {replay.rows:,} rows")
+    with full_disk_reported(out):
+        if fmt == "npz":
+            return export_npz(replay, Path(out))
+        return export_minari(replay, Path(out), f"{MINARI_NAMESPACE}/{name}-v0")
 
 
 def export_npz(replay: Replay, out: Path) -> Path:

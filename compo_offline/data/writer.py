@@ -14,6 +14,7 @@ cuts off: collection continues after the last complete episode.
 from __future__ import annotations
 
 import importlib.metadata
+import io
 import json
 import os
 import shutil
@@ -21,7 +22,7 @@ from collections.abc import Mapping
 from datetime import datetime, timezone
 from pathlib import Path
 from types import TracebackType
-from typing import IO, Any, Final
+from typing import Any, Final
 
 import h5py
 import numpy as np
@@ -36,7 +37,13 @@ from compo_offline.data.format import (
     row_shape,
 )
 from compo_offline.data.layout import canonical_dataset, task_dir
-from compo_offline.io import FolderLock, atomic_write_text, sha256_file
+from compo_offline.io import (
+    FolderLock,
+    atomic_write_text,
+    check_free_space,
+    full_disk_reported,
+    sha256_file,
+)
 from compo_offline.procs import parent_alive
 from compo_offline.tasks import Task
 
@@ -110,7 +117,7 @@ class DatasetWriter:
             "policy": _plain(policy),
             "config": _plain(config),
         }
-        self._files: dict[str, IO[bytes]] = {}
+        self._files: dict[str, io.FileIO] = {}
         # one writer per task folder: a second one would interleave its rows with ours
         self._lock = FolderLock(self.folder, f"the task folder of {self.task} ({self.dataset})")
         try:
@@ -120,8 +127,9 @@ class DatasetWriter:
                 raise DatasetError(f"{self.path} is already complete; delete it to collect again")
             resume = self._has_progress() and not fresh  # fresh: discard an unfinished partial
             self.rows, self.episodes = self._resume() if resume else self._start()
+            # unbuffered: nothing is left in a buffer to land after a failed episode is cut
             self._files = {
-                key: open(self._raw(key), "ab")  # noqa: SIM115 (closed by close())
+                key: open(self._raw(key), "ab", buffering=0)  # noqa: SIM115 (closed by close())
                 for key in STORED_KEYS
             }
         except BaseException:
@@ -216,12 +224,19 @@ class DatasetWriter:
         if not ends[-1] or ends[:-1].any():
             raise ValueError("an episode ends with its last row, which is a terminal or a timeout")
         arrays["timeouts"] &= 1 - arrays["terminals"]  # the published convention
-        for key, array in arrays.items():
-            f = self._files[key]
-            f.write(array.data)
-            f.flush()
-            if self.durable:
-                os.fsync(f.fileno())
+        try:
+            with full_disk_reported(self._partial):
+                for key, array in arrays.items():
+                    f = self._files[key]
+                    data = memoryview(array.tobytes())
+                    while data:  # unbuffered: a write may take only part of it
+                        data = data[f.write(data) or 0 :]
+                    if self.durable:
+                        os.fsync(f.fileno())
+        except BaseException:
+            for key in STORED_KEYS:  # drop the torn episode: the partial stays resumable
+                os.truncate(self._raw(key), self.rows * _row_bytes(key))
+            raise
         self.rows += steps
         self.episodes += 1
         self._commit(self.rows, self.episodes)
@@ -251,12 +266,8 @@ class DatasetWriter:
         )
         return values.reshape(stop - start, *shape)
 
-    def finish(self) -> Path:
-        """Assemble `data.hdf5` and `meta.json`, rename into place and return the file's path."""
-        if not self.episodes:
-            raise ValueError(f"no episodes were written for {self.task}")
-        self._close_raw()
-        assembled = self._partial / DATA_FILE
+    def _assemble(self, assembled: Path) -> None:
+        """Write the committed rows into one HDF5 file at `assembled`."""
         gzip = self._setup["compression"] == "gzip"
         with h5py.File(assembled, "w") as f:
             f.attrs["task"] = self.task.name
@@ -276,6 +287,27 @@ class DatasetWriter:
                 for start in range(0, self.rows, _COPY_ROWS):
                     stop = min(start + _COPY_ROWS, self.rows)
                     ds[start:stop] = self._read_raw(key, start, stop)
+
+    def discard(self) -> None:
+        """Delete the unfinished part and release the folder (for a collection that restarts)."""
+        self.close()
+        shutil.rmtree(self._partial, ignore_errors=True)
+
+    def finish(self) -> Path:
+        """Assemble `data.hdf5` and `meta.json`, rename into place and return the file's path."""
+        if not self.episodes:
+            raise ValueError(f"no episodes were written for {self.task}")
+        self._close_raw()
+        assembled = self._partial / DATA_FILE
+        # HDF5 may crash on a full disk rather than raise: check before (uncompressed bound)
+        raw_bytes = self.rows * sum(_row_bytes(key) for key in STORED_KEYS)
+        check_free_space(self.folder, raw_bytes, f"{self.path} ({self.rows:,} rows)")
+        try:
+            with full_disk_reported(self.path):
+                self._assemble(assembled)
+        except BaseException:
+            assembled.unlink(missing_ok=True)
+            raise
         terminals, timeouts, successes = (
             self._read_raw(k, 0, self.rows).astype(bool)
             for k in ("terminals", "timeouts", "successes")
