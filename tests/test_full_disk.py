@@ -69,7 +69,7 @@ def test_a_full_disk_while_assembling_leaves_no_file(
     writer = DatasetWriter(tmp_path, "expert", TASK, policy=POLICY, config=CONFIG)
     writer.add_episode(**episode(TASK, seed=1))
     monkeypatch.setattr(h5py.Dataset, "__setitem__", _no_space)
-    with pytest.raises(DiskFull, match="no space left on device writing .*data.hdf5"):
+    with pytest.raises(DiskFull, match=r"no space left on device writing .*data\.hdf5"):
         writer.finish()
     assert not writer.path.exists() and not (writer.folder / PARTIAL / "data.hdf5").exists()
 
