@@ -12,7 +12,7 @@ from typing import Annotated, Any, TypeVar
 
 import typer
 
-from compo_offline.errors import UserError
+from compo_offline.errors import ReportedError, UserError
 
 app = typer.Typer(
     name="compo",
@@ -53,7 +53,7 @@ F = TypeVar("F", bound=Callable[..., Any])
 
 
 def _user_errors(func: F) -> F:
-    """Turn a UserError into one line on stderr and exit code 2, without a traceback."""
+    """A UserError is one line on stderr and exit code 2, a ReportedError exit code 1."""
 
     @functools.wraps(func)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
@@ -62,6 +62,9 @@ def _user_errors(func: F) -> F:
         except UserError as err:
             typer.echo(f"error: {err}", err=True)
             raise typer.Exit(2) from None
+        except ReportedError as err:
+            typer.echo(f"error: {err}", err=True)
+            raise typer.Exit(1) from None
 
     return wrapper  # type: ignore[return-value]
 

@@ -27,8 +27,9 @@ from typing import Any, Final
 
 import numpy as np
 
-from compo_offline.errors import UserError
+from compo_offline.errors import ReportedError, UserError
 from compo_offline.io import DiskFull, check_free_space
+from compo_offline.procs import describe_exit
 from compo_offline.splits import load_task_list
 from compo_offline.tasks import ACTION_DIM, OBS_DIM, Task, all_tasks, parse_tasks
 
@@ -38,6 +39,10 @@ COLLECTORS: Final = {"warmstart": "sac", "expert": "ppo", "medium": "ppo", "medi
 
 class CollectionError(UserError):
     """A collection that cannot start: unknown dataset, tasks, no disk space, no agent."""
+
+
+class WorkerDied(ReportedError):
+    """A collection worker died without a report (killed, out of memory); names its task."""
 
 
 _KEYS: Final = ("observations", "actions", "rewards", "terminals", "timeouts", "successes")
@@ -376,24 +381,86 @@ def run_collect(cfg: Any, *, progress: bool = True) -> list[Path]:
 def _collect_in_processes(
     workers: int, jobs: list[tuple[Callable[..., Path], tuple[Any, ...]]], progress: bool
 ) -> None:
-    """One task per worker process at a time (`workers=`); a bar over the tasks."""
+    """One process per task, `workers=` at a time; a bar over the tasks.
+
+    Each job's process is its own, so a death names its task and signal. After a failure no
+    new task starts; the running ones finish (their work would be lost), then the first
+    failure is raised. Ctrl-C reaches only this process (workers ignore it), which stops them.
+    """
     import multiprocessing as mp
     import os
-    from concurrent.futures import ProcessPoolExecutor, as_completed
+    from multiprocessing.connection import wait
 
     from tqdm import tqdm
 
+    context = mp.get_context("spawn")  # MuJoCo is not fork-safe
+    pending = list(jobs)
+    running: dict[Any, tuple[Any, Any, Task]] = {}  # sentinel -> (process, pipe, task)
+    failure: BaseException | None = None
+    bar = tqdm(total=len(jobs), unit="task", disable=not progress)
+    try:
+        while pending or running:
+            while pending and failure is None and len(running) < workers:
+                function, args = pending.pop(0)
+                receiver, sender = context.Pipe(duplex=False)
+                process = context.Process(
+                    target=_run_job, args=(sender, os.getpid(), function, args), daemon=True
+                )
+                process.start()
+                sender.close()
+                running[process.sentinel] = (process, receiver, args[1])
+            if not running:
+                break
+            for sentinel in wait(list(running)):
+                process, receiver, task = running.pop(sentinel)
+                try:
+                    outcome = receiver.recv()
+                except EOFError:  # no report: the process died
+                    outcome = _DIED
+                process.join()
+                receiver.close()
+                if outcome is _DIED:
+                    outcome = WorkerDied(
+                        f"the worker collecting {task} (pid {process.pid}) died: "
+                        f"{describe_exit(process.exitcode)}; its task restarts on the next run"
+                    )
+                if isinstance(outcome, BaseException) and failure is None:
+                    failure = outcome
+                bar.update(1)
+    finally:
+        bar.close()
+        for process, _, _ in running.values():  # interrupted: stop the others
+            process.terminate()
+            process.join()
+    if failure is not None:
+        raise failure
+
+
+_DIED: Final = "died"  # a job process that ended without a report
+
+
+def _run_job(
+    sender: Any, parent: int, function: Callable[..., Path], args: tuple[Any, ...]
+) -> None:
+    """A job process: run one task's collection, report None or the exception to the parent."""
+    import signal
+    import traceback
+
     from compo_offline.procs import exit_with_parent
 
-    context = mp.get_context("spawn")  # MuJoCo is not fork-safe
-    with ProcessPoolExecutor(
-        max_workers=workers,
-        mp_context=context,
-        initializer=exit_with_parent,
-        initargs=(os.getpid(),),
-    ) as pool:
-        futures = [pool.submit(function, *args, progress=False) for function, args in jobs]
-        for future in tqdm(
-            as_completed(futures), total=len(futures), unit="task", disable=not progress
-        ):
-            future.result()  # re-raises a worker's error
+    exit_with_parent(parent)
+    signal.signal(
+        signal.SIGINT, signal.SIG_IGN
+    )  # Ctrl-C reaches the whole group; the parent decides
+    try:
+        function(*args, progress=False)
+        outcome: BaseException | None = None
+    except Exception as err:  # reported to the parent, which raises it
+        outcome = (
+            err
+            if isinstance(err, UserError)
+            else RuntimeError(
+                f"collecting {args[1]} raised in its worker:\n{traceback.format_exc()}"
+            )
+        )
+    sender.send(outcome)

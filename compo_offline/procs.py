@@ -45,3 +45,15 @@ def _watch() -> None:
     while parent_alive():
         time.sleep(_POLL_S)
     os.kill(os.getpid(), signal.SIGKILL)
+
+
+def describe_exit(code: int | None) -> str:
+    """How a process ended, from its exit code: `exit code 3`, `killed by SIGKILL`."""
+    if code is None:
+        return "it closed its pipe but is still running"
+    if code >= 0:
+        return f"exit code {code}"
+    try:
+        return f"killed by {signal.Signals(-code).name}"
+    except ValueError:
+        return f"killed by signal {-code}"

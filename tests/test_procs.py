@@ -109,3 +109,46 @@ def test_a_worker_whose_parent_died_commits_no_data(
     with pytest.raises(DatasetError, match="was stopped; not committed"):
         writer.finish()
     assert not writer.path.exists()
+
+
+def killed_job(cfg: object, task: str, seed: int, progress: bool = False) -> None:
+    """A collection job whose process is killed (as by the OOM killer)."""
+    os.kill(os.getpid(), signal.SIGKILL)
+
+
+def refused_job(cfg: object, task: str, seed: int, progress: bool = False) -> None:
+    """A collection job that fails with a user error."""
+    raise DatasetError(f"{task}: no such thing")
+
+
+def test_a_dead_collection_worker_is_one_line_naming_its_task_and_signal() -> None:
+    from compo_offline.collect import WorkerDied, _collect_in_processes
+
+    start = time.monotonic()
+    with pytest.raises(WorkerDied) as err:
+        _collect_in_processes(2, [(killed_job, (None, TASKS[1], 0))], progress=False)
+    assert time.monotonic() - start < 30
+    message = str(err.value)
+    assert f"the worker collecting {TASKS[1]} (pid " in message
+    assert "died: killed by SIGKILL" in message and "\n" not in message
+    with pytest.raises(DatasetError, match=f"^{TASKS[0]}: no such thing$"):
+        _collect_in_processes(2, [(refused_job, (None, TASKS[0], 0))], progress=False)
+
+
+def test_the_cli_prints_a_dead_env_worker_in_one_line(capsys: pytest.CaptureFixture[str]) -> None:
+    import typer
+
+    from compo_offline.cli import _user_errors
+    from compo_offline.envs.vector import WorkerError
+
+    @_user_errors
+    def evaluate() -> None:
+        raise WorkerError(f"worker 1 (pid 7, tasks {TASKS[0]}) died: killed by SIGKILL", [])
+
+    with pytest.raises(typer.Exit) as exit_:
+        evaluate()
+    assert exit_.value.exit_code == 1
+    assert (
+        capsys.readouterr().err
+        == f"error: worker 1 (pid 7, tasks {TASKS[0]}) died: killed by SIGKILL\n"
+    )

@@ -47,8 +47,8 @@ import numpy as np
 import numpy.typing as npt
 from gymnasium.spaces import Box
 
-from compo_offline.errors import UserError
-from compo_offline.procs import exit_with_parent
+from compo_offline.errors import ReportedError, UserError
+from compo_offline.procs import describe_exit, exit_with_parent
 from compo_offline.tasks import Task
 
 EnvFn = Callable[..., gymnasium.Env]
@@ -69,7 +69,7 @@ class InvalidCallError(UserError):
     """Actions, seeds or a mask the pool cannot use, or a call it cannot serve now."""
 
 
-class WorkerError(RuntimeError):
+class WorkerError(ReportedError, RuntimeError):
     """A worker raised, died or stopped answering; `tasks` are the tasks it was running."""
 
     def __init__(self, message: str, tasks: Sequence[Task]) -> None:
@@ -476,7 +476,7 @@ class VectorEnv:
         tasks = self._group(w)
         return WorkerError(
             f"worker {w} (pid {proc.pid}, tasks {', '.join(t.name for t in tasks)}) "
-            f"died: {_describe_exit(proc.exitcode)}",
+            f"died: {describe_exit(proc.exitcode)}",
             tasks,
         )
 
@@ -589,17 +589,6 @@ def _stop_workers(procs: list[BaseProcess], conns: list[Connection]) -> None:
 
 def _is_seed(value: object) -> TypeGuard[int | np.integer[Any]]:
     return isinstance(value, (int, np.integer)) and not isinstance(value, bool) and bool(value >= 0)
-
-
-def _describe_exit(code: int | None) -> str:
-    if code is None:
-        return "it closed its pipe but is still running"
-    if code >= 0:
-        return f"exit code {code}"
-    try:
-        return f"killed by {signal.Signals(-code).name}"
-    except ValueError:
-        return f"killed by signal {-code}"
 
 
 def _proc_status_kb(pid: int) -> dict[str, int]:
