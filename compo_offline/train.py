@@ -45,6 +45,7 @@ from compo_offline.splits import Split, canonical_family, find_split_file, load_
 from compo_offline.tasks import ACTION_DIM, OBS_DIM, Task
 
 CHECKPOINT = "checkpoint.pt"
+CONFIG = "config.yaml"
 POLICY = "policy.pt"
 METRICS = "metrics.csv"
 
@@ -141,13 +142,16 @@ def _comparable(cfg: Any) -> dict[str, Any]:
 
 
 def _prepare_run_dir(cfg: Any, directory: Path, split: Split, resume: bool) -> None:
-    """Refuse to overwrite a finished run or to resume with another config; write the run files."""
-    saved = directory / "config.yaml"
-    if saved.exists():
+    """Refuse to overwrite a run or to resume with another config; write the run files.
+
+    A run without a checkpoint (killed before its first) holds nothing to keep: it starts over.
+    """
+    saved = directory / CONFIG
+    if saved.exists() and (resume or (directory / CHECKPOINT).exists()):
         if not resume:
-            state = "finished" if (directory / POLICY).exists() else "unfinished"
+            state = "a finished" if (directory / POLICY).exists() else "an unfinished"
             raise TrainingError(
-                f"{directory} holds a {state} run; pass --resume to continue it up to "
+                f"{directory} holds {state} run; pass --resume to continue it up to "
                 "train.steps, or choose another seed or paths.runs"
             )
         changed = differences(_comparable(OmegaConf.load(saved)), _comparable(cfg))
@@ -334,8 +338,8 @@ def run_train(cfg: Any, *, resume: bool = False, progress: bool = True) -> Train
             f"{len(missing)} train task(s) of the split have no data under {cfg.data.root}: "
             f"{', '.join(missing)}"
         )
-    if resume and not (directory / CHECKPOINT).exists():
-        raise TrainingError(f"nothing to resume: no {CHECKPOINT} in {directory}")
+    if resume and not (directory / CHECKPOINT).exists() and not (directory / CONFIG).exists():
+        raise TrainingError(f"nothing to resume: {directory} holds no run; train without --resume")
     # one process trains a run at a time; a full disk is one line
     with FolderLock(directory, "run directory"), full_disk_reported(directory):
         return _train(cfg, split, directory, expert, expert_dataset, resume, progress)
@@ -355,6 +359,7 @@ def _train(
     from compo_offline.data import Sampler, load_tasks
 
     opts = cfg.train
+    resume = resume and (directory / CHECKPOINT).exists()  # killed before its first: start over
     _prepare_run_dir(cfg, directory, split, resume)
     if opts.threads is not None:
         torch.set_num_threads(opts.threads)

@@ -266,3 +266,38 @@ def test_a_second_process_on_a_run_directory_is_refused(
     monkeypatch.setattr(BC, "update", with_a_second_writer)
     run_train(cfg, progress=False)
     assert refused and f"is in use by another compo process (pid {os.getpid()})" in refused[0]
+
+
+@pytest.mark.parametrize("resume", [False, True])
+def test_a_run_killed_before_its_first_checkpoint_starts_over(
+    data_root: Path, split_file: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, resume: bool
+) -> None:
+    from compo_offline.algos import BC
+
+    update, calls = BC.update, [0]
+
+    def killed(self, batch):
+        calls[0] += 1
+        if calls[0] == 7:  # after metrics rows, before the first checkpoint (step 10)
+            raise SystemExit(137)
+        return update(self, batch)
+
+    cfg = config(data_root, tmp_path, split_file, "train.steps=12")
+    monkeypatch.setattr(BC, "update", killed)
+    with pytest.raises(SystemExit):
+        run_train(cfg, progress=False)
+    assert (run_dir(cfg) / "config.yaml").exists() and not (run_dir(cfg) / "checkpoint.pt").exists()
+    monkeypatch.setattr(BC, "update", update)
+    assert run_train(cfg, resume=resume, progress=False).steps == 12
+    with (run_dir(cfg) / "metrics.csv").open() as f:
+        assert [int(r["step"]) for r in csv.DictReader(f)] == [5, 10, 12]
+    with pytest.raises(TrainingError, match="holds a finished run"):
+        run_train(cfg, progress=False)
+
+
+def test_resume_of_a_run_that_never_started_says_how(
+    data_root: Path, split_file: Path, tmp_path: Path
+) -> None:
+    cfg = config(data_root, tmp_path, split_file, "train.steps=4")
+    with pytest.raises(TrainingError, match="holds no run; train without --resume"):
+        run_train(cfg, resume=True, progress=False)
