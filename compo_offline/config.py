@@ -8,12 +8,13 @@ one-line message saying what is wrong and what is valid.
 
 from __future__ import annotations
 
+import math
 import re
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Final
 
-from omegaconf import DictConfig, OmegaConf, open_dict
+from omegaconf import DictConfig, ListConfig, OmegaConf, open_dict
 from omegaconf.errors import ConfigKeyError, OmegaConfBaseException, ValidationError
 
 from compo_offline.errors import UserError
@@ -392,8 +393,9 @@ def validate(cfg: DictConfig, command: str) -> None:
     except (UnknownNameError, SplitError) as err:
         raise ConfigError(str(err)) from None
     for key in ("seed", "split_seed"):
-        if cfg[key] is not None and cfg[key] < 0:
-            raise ConfigError(f"{key} must be >= 0, got {cfg[key]}")
+        if cfg[key] is not None and not 0 <= cfg[key] <= MAX_SEED:
+            raise ConfigError(f"{key} must be >= 0 and <= {MAX_SEED} (2**32 - 1), got {cfg[key]}")
+    _check_ranges(cfg)
     if not _DEVICE.match(cfg.device):
         raise ConfigError(f"device={cfg.device!r}; valid: auto, cpu, cuda, cuda:<n>, mps")
     network = cfg.get("network")
@@ -404,6 +406,98 @@ def validate(cfg: DictConfig, command: str) -> None:
                 f"network.modules must be exactly {', '.join(COMPOSITIONAL_CHAIN)}; "
                 f"got {', '.join(sorted(modules))}"
             )
+
+
+# --- value ranges -------------------------------------------------------------------------------
+
+MAX_SEED: Final = 2**32 - 1  # numpy's and torch's seeds take offsets added to this
+ACTIVATIONS: Final = ("relu", "tanh", "identity")  # networks.compositional.ACTIVATIONS
+
+
+def _positive(value: Any) -> bool:
+    return value >= 1
+
+
+def _optional_positive(value: Any) -> bool:
+    return value is None or value >= 1
+
+
+def _positive_real(value: Any) -> bool:
+    return math.isfinite(value) and value > 0
+
+
+def _non_negative_real(value: Any) -> bool:
+    return math.isfinite(value) and value >= 0
+
+
+def _open_unit(value: Any) -> bool:
+    return 0 < value < 1
+
+
+def _unit(value: Any) -> bool:
+    return 0 <= value <= 1
+
+
+def _half_open_unit(value: Any) -> bool:
+    return 0 < value <= 1
+
+
+def _widths(value: Any) -> bool:
+    return len(value) > 0 and all(width >= 1 for width in value)
+
+
+def _activation(value: Any) -> bool:
+    return value in ACTIVATIONS
+
+
+# (rule, what is valid, keys): a key a command's config lacks is skipped.
+_RANGES: Final[tuple[tuple[Callable[[Any], bool], str, tuple[str, ...]], ...]] = (
+    (_positive, ">= 1", (
+        "train.steps", "train.log_every", "train.checkpoint_every", "train.eval_tasks",
+        "train.batch_per_task", "transitions_per_task", "workers", "shards", "env.horizon",
+        "algo.steps", "algo.n_critics", "behaviour.steps", "behaviour.batch_size",
+        "behaviour.replay_size", "behaviour.update_every", "behaviour.steps_per_epoch",
+        "behaviour.train_pi_iters", "behaviour.train_v_iters", "behaviour.success_window",
+    )),
+    (_optional_positive, "null or >= 1", ("train.eval_every",)),
+    (_positive_real, "a finite number > 0", (
+        "algo.learning_rate", "algo.actor_learning_rate", "algo.critic_learning_rate",
+        "algo.adam_eps", "algo.max_weight", "behaviour.learning_rate", "behaviour.pi_lr",
+        "behaviour.vf_lr",
+    )),
+    (_non_negative_real, "a finite number >= 0", (
+        "algo.weight_temp", "behaviour.alpha", "behaviour.start_steps", "behaviour.update_after",
+        "behaviour.target_kl", "behaviour.clip_ratio",
+    )),
+    (_open_unit, "strictly between 0 and 1", ("algo.expectile",)),
+    (_half_open_unit, "> 0 and <= 1", ("algo.tau",)),
+    (_unit, "between 0 and 1", (
+        "algo.gamma", "behaviour.gamma", "behaviour.gae_lambda", "behaviour.polyak",
+    )),
+    (_widths, "a non-empty list of widths >= 1, e.g. [256, 256]", (
+        "network.hidden_sizes", "behaviour.hidden_sizes",
+    )),
+    (_activation, ", ".join(ACTIVATIONS), ("network.activation", "behaviour.activation")),
+)  # fmt: skip
+
+
+def _check_ranges(cfg: DictConfig) -> None:
+    """One line for the first value outside its valid range (see `_RANGES`)."""
+    absent = object()
+    for rule, valid, keys in _RANGES:
+        for key in keys:
+            value = OmegaConf.select(cfg, key, default=absent)
+            if value is not absent and not rule(value):
+                shown = list(value) if isinstance(value, ListConfig) else value
+                raise ConfigError(f"{key}={shown!r} is out of range; valid: {valid}")
+    network = cfg.get("network")
+    if isinstance(network, DictConfig) and network.get("name") == "compositional":
+        for name, module in network.modules.items():
+            if not all(width >= 1 for width in module.hidden):
+                raise ConfigError(
+                    f"network.modules.{name}.hidden={list(module.hidden)} is out of range; "
+                    "valid: widths >= 1"
+                )
 
 
 def differences(old: Any, new: Any, prefix: str = "") -> list[str]:

@@ -151,3 +151,19 @@ class FolderLock:
 
     def __exit__(self, *exc: object) -> None:
         self.release()
+
+
+class UnwritableFolder(UserError):
+    """An output folder that cannot be created or written."""
+
+
+def make_folder(path: str | os.PathLike[str], what: str) -> Path:
+    """Create `path` (and its parents) for writing `what`, or say in one line why not."""
+    folder = Path(path)
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise UnwritableFolder(f"cannot write {what} {folder}: {err.strerror or err}") from None
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise UnwritableFolder(f"cannot write {what} {folder}: permission denied")
+    return folder

@@ -100,10 +100,21 @@ def resolve_split(cfg: Any) -> Split:
 
 
 def resolve_device(name: str) -> torch.device:
-    """`auto` is CUDA when available, else CPU."""
+    """`auto` is CUDA when available, else CPU; a device this machine lacks is a TrainingError."""
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(name)
+    device = torch.device(name)
+    if device.type == "cuda":
+        count = torch.cuda.device_count() if torch.cuda.is_available() else 0
+        if count == 0 or (device.index or 0) >= count:
+            build = f"CUDA {torch.version.cuda}" if torch.version.cuda else "a CPU-only build"
+            raise TrainingError(
+                f"device={name}: torch ({build}) sees {count} CUDA device(s); valid here: "
+                + ", ".join(["auto", "cpu", *(f"cuda:{i}" for i in range(count))])
+            )
+    if device.type == "mps" and not torch.backends.mps.is_available():
+        raise TrainingError(f"device={name}: MPS is not available here; valid here: auto, cpu")
+    return device
 
 
 # --- the run's files ---------------------------------------------------------------------------
@@ -303,6 +314,21 @@ def _stop_between_updates() -> Iterator[_StopRequest]:
         restore()
 
 
+def _check_batch_memory(batch_size: int, opts: Any) -> None:
+    """Refuse a batch that cannot fit in memory: the sampler's arrays plus their tensors."""
+    from compo_offline.data.replay import available_memory
+
+    observation = OBS_DIM * np.dtype(opts.obs_dtype).itemsize
+    row = 2 * observation + 4 * (2 * OBS_DIM + ACTION_DIM + 3)
+    needed, available = 2 * batch_size * row, available_memory()
+    if available is not None and needed > available:
+        raise TrainingError(
+            f"train.batch_per_task={opts.batch_per_task}: a batch of {batch_size:,} rows needs "
+            f"about {needed / 2**30:.1f} GiB of memory, {available / 2**30:.1f} GiB is available; "
+            "lower train.batch_per_task"
+        )
+
+
 def _to_tensors(batch: Any, device: torch.device) -> TensorBatch:
     def tensor(x: np.ndarray, column: bool = False) -> torch.Tensor:
         t = torch.from_numpy(x).to(device, non_blocking=True).float()
@@ -360,6 +386,8 @@ def _train(
 
     opts = cfg.train
     resume = resume and (directory / CHECKPOINT).exists()  # killed before its first: start over
+    device = resolve_device(cfg.device)
+    _check_batch_memory(len(split.train) * opts.batch_per_task, opts)
     _prepare_run_dir(cfg, directory, split, resume)
     if opts.threads is not None:
         torch.set_num_threads(opts.threads)
@@ -376,7 +404,6 @@ def _train(
         raise TrainingError(
             f"observations have {replay.observations.shape[1]} dims; training needs {OBS_DIM}"
         )
-    device = resolve_device(cfg.device)
     batch_size = len(replay.tasks) * opts.batch_per_task
     sampler = Sampler(
         replay, batch_size=batch_size, balanced=opts.balanced, seed=cfg.seed, reuse=True

@@ -132,7 +132,7 @@ def test_datasets_map_to_store_folders() -> None:
         (["algo.lr=1"], "unknown config key 'algo.lr' in algo; valid: kind, learning_rate"),
         (["+algo.lr=1"], "unknown config key 'algo.lr' in algo; valid: kind, learning_rate"),
         (["seed=abc"], "seed: Value 'abc' of type 'str' could not be converted to Integer"),
-        (["seed=-2"], "seed must be >= 0, got -2"),
+        (["seed=-2"], "seed must be >= 0 and <= 4294967295 (2**32 - 1), got -2"),
         (["seed"], "not an override: 'seed'"),
         (["sampling=restricted"], "sampling=restricted needs element="),
         (["element=IIWA"], "element=IIWA applies only to sampling=restricted or smallscale, not uniform"),
@@ -162,3 +162,42 @@ def test_launcher_configs_compose(launcher: str, target: str) -> None:
     with initialize_config_dir(config_dir=str(conf_dir()), version_base="1.3"):
         cfg = hydra_compose("train", [f"hydra/launcher={launcher}"], return_hydra_config=True)
     assert target in cfg.hydra.launcher._target_.lower()
+
+
+@pytest.mark.parametrize(
+    ("command", "override", "message"),
+    [
+        ("train", "seed=99999999999999999999", "seed must be >= 0 and <= 4294967295"),
+        ("train", "train.steps=0", "train.steps=0 is out of range; valid: >= 1"),
+        ("train", "train.steps=-5", "train.steps=-5 is out of range; valid: >= 1"),
+        ("train", "train.log_every=0", "train.log_every=0 is out of range; valid: >= 1"),
+        ("train", "train.checkpoint_every=0", "train.checkpoint_every=0 is out of range"),
+        ("train", "train.eval_every=-1", "train.eval_every=-1 is out of range; valid: null or >= 1"),
+        ("train", "algo.learning_rate=-1", "algo.learning_rate=-1.0 is out of range; valid: a finite number > 0"),
+        ("train", "algo.learning_rate=nan", "algo.learning_rate=nan is out of range"),
+        ("train", "algo=iql algo.expectile=2", "algo.expectile=2.0 is out of range; valid: strictly between 0 and 1"),
+        ("train", "network.hidden_sizes=[-1]", "network.hidden_sizes=[-1] is out of range; valid: a non-empty list"),
+        ("train", "network.hidden_sizes=[]", "network.hidden_sizes=[] is out of range"),
+        ("train", "network.activation=foo", "network.activation='foo' is out of range; valid: relu, tanh, identity"),
+        ("train", "network=compositional network.modules.robot.hidden=[0]", "network.modules.robot.hidden=[0] is out of range"),
+        ("train", "env.horizon=0", "env.horizon=0 is out of range; valid: >= 1"),
+        ("collect", "transitions_per_task=0", "transitions_per_task=0 is out of range; valid: >= 1"),
+        ("collect", "transitions_per_task=-5", "transitions_per_task=-5 is out of range"),
+        ("collect", "workers=0", "workers=0 is out of range; valid: >= 1"),
+        ("collect", "workers=-1", "workers=-1 is out of range"),
+        ("collect", "dataset=warmstart behaviour.batch_size=0", "behaviour.batch_size=0 is out of range"),
+        ("eval", "env.horizon=0", "env.horizon=0 is out of range"),
+    ],
+)  # fmt: skip
+def test_values_out_of_range_are_one_line_errors(command: str, override: str, message: str) -> None:
+    with pytest.raises(ConfigError) as err:
+        compose(command, override.split())
+    assert message in str(err.value)
+    assert "\n" not in str(err.value)
+
+
+def test_the_schema_knows_the_networks_activations() -> None:
+    from compo_offline.config import ACTIVATIONS
+    from compo_offline.networks.compositional import ACTIVATIONS as BUILT
+
+    assert set(ACTIVATIONS) == set(BUILT)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+import re
 from pathlib import Path
 
 import pytest
@@ -301,3 +302,25 @@ def test_resume_of_a_run_that_never_started_says_how(
     cfg = config(data_root, tmp_path, split_file, "train.steps=4")
     with pytest.raises(TrainingError, match="holds no run; train without --resume"):
         run_train(cfg, resume=True, progress=False)
+
+
+@pytest.mark.parametrize(
+    ("override", "message"),
+    [
+        ("train.batch_per_task=100000000", r"train.batch_per_task=100000000: a batch of 200,000,000 rows needs about [\d.]+ GiB"),
+        ("train.cache_dir=/proc/nope", "cannot write the cache folder (cache_dir) /proc/nope: "),
+        ("device=cuda:7", "device=cuda:7: torch .* sees \\d+ CUDA device\\(s\\); valid here: auto, cpu"),
+    ],
+)  # fmt: skip
+def test_impossible_resources_are_one_line_before_anything_is_written(
+    data_root: Path, split_file: Path, tmp_path: Path, override: str, message: str
+) -> None:
+    from compo_offline.errors import UserError
+
+    cfg = config(data_root, tmp_path, split_file, "train.steps=2", override)
+    with pytest.raises(UserError) as err:
+        run_train(cfg, progress=False)
+    assert re.search(message, str(err.value)) or message in str(err.value), err.value
+    assert "\n" not in str(err.value)
+    if "cache_dir" not in override:
+        assert not (run_dir(cfg) / "config.yaml").exists()

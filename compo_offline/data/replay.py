@@ -36,6 +36,7 @@ from compo_offline.data.format import (
 from compo_offline.data.layout import canonical_dataset, find_task_file
 from compo_offline.data.npy import NpyStream
 from compo_offline.data.reader import Flags, TaskFile
+from compo_offline.io import make_folder
 from compo_offline.tasks import Task, parse_tasks
 
 OBS_DTYPES: Final = ("float32", "float16")
@@ -325,6 +326,7 @@ def _cache_key(sources: Sequence[Source], obs_dtype: str) -> str:
 
 
 def _cached(sources: Sequence[Source], cache_dir: Path, obs_dtype: str) -> Replay:
+    make_folder(cache_dir, "the cache folder (cache_dir)")
     folder = cache_dir / _cache_key(sources, obs_dtype)
     if not (folder / MANIFEST).is_file():
         _build_cache(sources, folder, obs_dtype)
