@@ -247,6 +247,10 @@ def read_split(path: str | Path) -> Split:
         text = path.read_text(encoding="utf-8")
     except OSError as err:
         raise SplitError(f"{path}: cannot read: {err.strerror or err}") from None
+    except UnicodeDecodeError as err:
+        raise SplitError(
+            f"{path}: not UTF-8 text (byte {err.start}); a split file is JSON in UTF-8"
+        ) from None
     try:
         data = json.loads(text)
     except json.JSONDecodeError as err:

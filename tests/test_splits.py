@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 from collections import Counter
 from pathlib import Path
 
@@ -273,3 +274,19 @@ def test_generation_rejects_bad_arguments() -> None:
         generate_split("uniform", 0, "IIWA")
     with pytest.raises(SplitError, match="seed must be >= 0"):
         generate_split("uniform", -1)
+
+
+def test_a_file_that_is_not_utf8_is_one_line_everywhere(tmp_path: Path, runner) -> None:
+    from compo_offline.cli import app
+    from compo_offline.collect import resolve_tasks
+
+    path = tmp_path / "split_0.json"
+    path.write_bytes(b'{"train": [["IIWA", "Box", "None", "Push\xff"]], "test": []}')
+    message = f"{path}: not UTF-8 text (byte 40); a split file is JSON in UTF-8"
+    with pytest.raises(SplitError, match=re.escape(message)):
+        load_task_list(path)
+    with pytest.raises(SplitError, match=re.escape(message)):
+        resolve_tasks(str(path))
+    result = runner.invoke(app, ["split", "--check", str(path)])
+    assert result.exit_code == 1 and f"FAIL {message}" in result.output
+    assert "Traceback" not in result.output
