@@ -151,7 +151,7 @@ def _record_task(
     from compo_offline.data import DatasetWriter
     from compo_offline.envs import make
 
-    env = make(task, horizon=cfg.env.horizon)
+    env = make(task, horizon=cfg.env.horizon, reward_shaping=cfg.env.reward_shaping)
     bar = _bar(task, int(cfg.transitions_per_task), progress)
     with DatasetWriter(
         cfg.data.root, cfg.dataset.name, task, policy=policy, config=config, fresh=True

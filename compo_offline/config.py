@@ -144,8 +144,8 @@ class SACConfig:
 @dataclass
 class EnvConfig:
     horizon: int = HORIZON
-    controller: str = "joint"
-    reward_shaping: bool = True
+    controller: str = "joint"  # the only one: joint-position deltas, as the datasets
+    reward_shaping: bool = True  # False: reward 1 at success, else 0
     task_id_obs: bool = True
 
 
@@ -450,6 +450,10 @@ def _activation(value: Any) -> bool:
     return value in ACTIVATIONS
 
 
+def _joint(value: Any) -> bool:
+    return value == "joint"
+
+
 # (rule, what is valid, keys): a key a command's config lacks is skipped.
 _RANGES: Final[tuple[tuple[Callable[[Any], bool], str, tuple[str, ...]], ...]] = (
     (_positive, ">= 1", (
@@ -478,6 +482,7 @@ _RANGES: Final[tuple[tuple[Callable[[Any], bool], str, tuple[str, ...]], ...]] =
         "network.hidden_sizes", "behaviour.hidden_sizes",
     )),
     (_activation, ", ".join(ACTIVATIONS), ("network.activation", "behaviour.activation")),
+    (_joint, "joint (joint-position deltas, the only controller)", ("env.controller",)),
 )  # fmt: skip
 
 

@@ -356,6 +356,7 @@ def run_eval(cfg: Any, *, progress: bool = True) -> EvalResult:
         "reset_on_terminate": opts.reset_on_terminate,
         "horizon": cfg.env.horizon,
         "task_id_obs": cfg.env.task_id_obs,
+        "reward_shaping": cfg.env.reward_shaping,
         "policy_sha256": sha256_file(directory / "policy.pt"),
     }
     rows = _prepare_eval_dir(out, settings)
@@ -379,7 +380,10 @@ def run_eval(cfg: Any, *, progress: bool = True) -> EvalResult:
             episodes=opts.episodes,
             seed=opts.seed,
             horizon=cfg.env.horizon,
-            env_kwargs={"task_id_obs": cfg.env.task_id_obs},
+            env_kwargs={
+                "task_id_obs": cfg.env.task_id_obs,
+                "reward_shaping": cfg.env.reward_shaping,
+            },
             workers=opts.workers,
             reset_on_terminate=opts.reset_on_terminate,
             tasks_per_pool=opts.tasks_per_pool,
@@ -493,7 +497,7 @@ def _prepare_eval_dir(out: Path, settings: dict[str, Any]) -> dict[tuple[str, in
     """Check or write settings.json; the complete rows of episodes.csv by (task, episode)."""
     csv_path, settings_path = out / EPISODES, out / SETTINGS
     if settings_path.is_file():
-        old = json.loads(settings_path.read_text())
+        old = {"reward_shaping": True, **json.loads(settings_path.read_text())}  # older files
         changed = [f"{k} {old.get(k)!r} → {v!r}" for k, v in settings.items() if old.get(k) != v]
         if changed:
             raise EvalError(

@@ -248,7 +248,7 @@ class _Evaluator:
         from compo_offline.envs import VectorEnv
 
         chosen = list(tasks)[: cfg.train.eval_tasks]
-        kwargs = {"horizon": cfg.env.horizon}
+        kwargs = {"horizon": cfg.env.horizon, "reward_shaping": cfg.env.reward_shaping}
         self._pool = VectorEnv(chosen, num_workers=min(2, len(chosen)), env_kwargs=kwargs)
         self._policy = Policy(agent, device)
         self._horizon = cfg.env.horizon

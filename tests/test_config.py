@@ -187,6 +187,7 @@ def test_launcher_configs_compose(launcher: str, target: str) -> None:
         ("collect", "workers=-1", "workers=-1 is out of range"),
         ("collect", "dataset=warmstart behaviour.batch_size=0", "behaviour.batch_size=0 is out of range"),
         ("eval", "env.horizon=0", "env.horizon=0 is out of range"),
+        ("collect", "env.controller=osc", "env.controller='osc' is out of range; valid: joint"),
     ],
 )  # fmt: skip
 def test_values_out_of_range_are_one_line_errors(command: str, override: str, message: str) -> None:

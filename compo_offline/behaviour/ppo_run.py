@@ -411,7 +411,7 @@ class PPORun:
         with VectorEnv(
             self.tasks,
             num_workers=max(1, min(int(self.cfg.workers), n)),
-            env_kwargs={"horizon": self.horizon},
+            env_kwargs={"horizon": self.horizon, "reward_shaping": self.cfg.env.reward_shaping},
         ) as pool:
             train_ppo(
                 pool,

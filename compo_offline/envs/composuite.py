@@ -68,6 +68,7 @@ class CompoSuiteEnv(gymnasium.Env[np.ndarray, np.ndarray]):
         seed: int | None = None,
         task_id_obs: bool = True,
         horizon: int = 500,
+        reward_shaping: bool = True,
         render_mode: str | None = None,
         camera: str = "frontview",
         width: int = 256,
@@ -79,6 +80,7 @@ class CompoSuiteEnv(gymnasium.Env[np.ndarray, np.ndarray]):
         if horizon < 1:
             raise UserError(f"horizon must be >= 1, got {horizon}")
         self.horizon = horizon
+        self.reward_shaping = reward_shaping  # False: reward 1 at success, else 0 (the original's)
         self.render_mode = render_mode
         self._camera, self._width, self._height = camera, width, height
         self._renderer: mujoco.Renderer | None = None
@@ -235,6 +237,8 @@ class CompoSuiteEnv(gymnasium.Env[np.ndarray, np.ndarray]):
         self._timestep += 1
 
         reward, success = self.current_reward(float(a[7]))
+        if not self.reward_shaping:
+            reward = float(success)
         obj_z = float(self.data.xpos[self._obj_body][2])
         terminated = self.task.objective == "Push" and push_lifted(obj_z)
         truncated = self._timestep >= self.horizon

@@ -300,6 +300,26 @@ def test_rollout_rewards_are_in_unit_range_and_success_means_one(
             env.reset()
 
 
+def test_sparse_rewards_are_one_at_success_and_zero_elsewhere() -> None:
+    task = "Panda_Box_None_PickPlace"
+    shaped, sparse = make(task), make(task, reward_shaping=False)
+    shaped.reset(seed=3)
+    sparse.reset(seed=3)
+    rng = np.random.default_rng(3)
+    for _ in range(10):
+        action = rng.uniform(-1, 1, 8)
+        _, dense_reward, *_ = shaped.step(action)
+        _, reward, _, _, info = sparse.step(action)
+        assert 0.0 < dense_reward < 1.0  # the staged reach term
+        assert reward == 0.0 and not info["success"]
+    place_object(sparse, (0.1, 0.18, 0.85))  # the object in its bin, the gripper above it
+    move_grip_site(sparse, np.array([0.1, 0.18, 0.90]))
+    _, reward, _, _, info = sparse.step(np.zeros(8))
+    assert info["success"] and reward == 1.0
+    shaped.close()
+    sparse.close()
+
+
 # --- episodes, seeding, placement ----------------------------------------------------------------
 
 
