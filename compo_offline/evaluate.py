@@ -359,9 +359,9 @@ def run_eval(cfg: Any, *, progress: bool = True) -> EvalResult:
         "reward_shaping": cfg.env.reward_shaping,
         "policy_sha256": sha256_file(directory / "policy.pt"),
     }
-    rows = _prepare_eval_dir(out, settings)
     if opts.video:
         check_rendering()
+    rows = _prepare_eval_dir(out, settings)
     group_of = {t.name: g for t, g in groups}
     wanted = {(t.name, k) for t, _ in groups for k in range(opts.episodes)}
     done = {key for key in rows if key in wanted}
@@ -494,9 +494,13 @@ def _load_policy(directory: Path, cfg: Any) -> Any:
 
 
 def _prepare_eval_dir(out: Path, settings: dict[str, Any]) -> dict[tuple[str, int], list[str]]:
-    """Check or write settings.json; the complete rows of episodes.csv by (task, episode)."""
+    """Check or write settings.json; the complete rows of episodes.csv by (task, episode).
+
+    Settings without an episodes.csv belong to an evaluation that failed before its first
+    episode: there is nothing to keep, so they are replaced.
+    """
     csv_path, settings_path = out / EPISODES, out / SETTINGS
-    if settings_path.is_file():
+    if settings_path.is_file() and csv_path.exists():
         old = {"reward_shaping": True, **json.loads(settings_path.read_text())}  # older files
         changed = [f"{k} {old.get(k)!r} → {v!r}" for k, v in settings.items() if old.get(k) != v]
         if changed:

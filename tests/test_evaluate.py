@@ -16,7 +16,7 @@ import torch
 from typer.testing import CliRunner
 
 from compo_offline.cli import app
-from compo_offline.config import compose
+from compo_offline.config import ConfigError, compose
 from compo_offline.envs import make
 from compo_offline.evaluate import (
     COLUMNS,
@@ -272,3 +272,18 @@ def test_video_writes_a_gif_of_episode_0_per_task(evaluated, tmp_path: Path) -> 
                 (64, 64),
                 500,
             )
+
+
+def test_settings_of_an_evaluation_that_wrote_no_episode_do_not_block(
+    trained: Path, tmp_path: Path
+) -> None:
+    run = tmp_path / "run"
+    shutil.copytree(trained, run)
+    with pytest.raises(ConfigError, match=r"env\.horizon=0 is out of range"):
+        run_eval(compose("eval", [f"run={run}", "env.horizon=0"]), progress=False)
+    assert not (run / "eval").exists()
+    (run / "eval").mkdir()  # as left by an evaluation that failed before its first episode
+    (run / "eval" / "settings.json").write_text(json.dumps({"seed": 9, "horizon": 7}))
+    result = run_eval(eval_config(run), progress=False)
+    assert json.loads((run / "eval" / "settings.json").read_text())["horizon"] == HORIZON
+    assert result.summary["groups"]
