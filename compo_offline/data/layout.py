@@ -102,7 +102,7 @@ class DataFile:
 
 def describe_folder(path: Path) -> DataFile:
     """Read the dataset and task of a data file from its two parent folders' names."""
-    resolved = path.resolve()
+    resolved = path.parent.resolve() / path.name  # the link's folder names it, not its target's
     folder = resolved.parent.name.removesuffix(_TASK_FOLDER_SUFFIX)
     parent = resolved.parent.parent.name
     try:
@@ -123,8 +123,10 @@ def discover(path: str | os.PathLike[str]) -> list[DataFile]:
         return [describe_folder(base)]
     if not base.is_dir():
         raise DatasetError(f"{base} does not exist; give a dataset root, folder or data file")
-    patterns = (DATA_FILE, f"*/{DATA_FILE}", f"*/*/{DATA_FILE}")
-    files = sorted({p for pattern in patterns for p in base.glob(pattern) if p.is_file()})
+    folders = [base, *base.glob("*/"), *base.glob("*/*/")]
+    # every entry named data.hdf5, broken links and folders too (glob skips broken links):
+    # the checks report them
+    files = sorted({f / DATA_FILE for f in folders if os.path.lexists(f / DATA_FILE)})
     if not files:
         raise DatasetError(
             f"no {DATA_FILE} below {base}; expected <root>/<dataset>/<Task>/{DATA_FILE}"

@@ -8,7 +8,9 @@ of a key and each gzip chunk is decompressed once.
 from __future__ import annotations
 
 import math
+import os
 import re
+import stat
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
@@ -49,9 +51,13 @@ def _h5_reason(err: OSError) -> str:
 def open_hdf5(path: Path) -> h5py.File:
     """Open a data file for reading, or raise FileProblem naming why it is not usable."""
     try:
-        size = path.stat().st_size
+        info = path.stat()
     except OSError as err:
-        raise FileProblem(Problem(path, f"cannot read: {err.strerror}")) from None
+        link = f" (a symlink to {os.readlink(path)})" if path.is_symlink() else ""
+        raise FileProblem(Problem(path, f"cannot read{link}: {err.strerror}")) from None
+    if stat.S_ISDIR(info.st_mode):
+        raise FileProblem(Problem(path, "is a folder; expected an HDF5 file"))
+    size = info.st_size
     if size == 0:
         raise FileProblem(Problem(path, "empty file (0 bytes); expected an HDF5 file"))
     if not h5py.is_hdf5(path):

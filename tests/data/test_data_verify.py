@@ -64,6 +64,27 @@ def _not_hdf5(root: Path) -> tuple[Path, str]:
     return path, "not an HDF5 file"
 
 
+def _dangling_link(root: Path) -> tuple[Path, str]:
+    path = _file(root)
+    path.parent.mkdir(parents=True)
+    path.symlink_to("gone.hdf5")
+    return path, "cannot read (a symlink to gone.hdf5): No such file or directory"
+
+
+def _link_loop(root: Path) -> tuple[Path, str]:
+    path = _file(root)
+    path.parent.mkdir(parents=True)
+    path.symlink_to("loop.hdf5")
+    (path.parent / "loop.hdf5").symlink_to("data.hdf5")
+    return path, "cannot read (a symlink to loop.hdf5): Too many levels of symbolic links"
+
+
+def _folder(root: Path) -> tuple[Path, str]:
+    path = _file(root)
+    path.mkdir(parents=True)
+    return path, "is a folder; expected an HDF5 file"
+
+
 # name -> (build the file, the expected message after "error: FILE: ", loading fails too)
 ERRORS: dict[str, tuple[Callable[[Path], tuple[Path, str]], bool]] = {
     "missing key": (lambda r: (_write(r, actions=None), f"actions: {MISSING}"), True),
@@ -112,6 +133,9 @@ ERRORS: dict[str, tuple[Callable[[Path], tuple[Path, str]], bool]] = {
     "truncated file": (_truncated, True),
     "empty file": (_empty, True),
     "not HDF5": (_not_hdf5, True),
+    "dangling symlink": (_dangling_link, False),
+    "symlink loop": (_link_loop, False),
+    "folder named data.hdf5": (_folder, False),
     "another task's data": (
         lambda r: (
             write_h5(_file(r, OTHER), ROWS),
