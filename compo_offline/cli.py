@@ -12,7 +12,7 @@ from typing import Annotated, Any, TypeVar
 
 import typer
 
-from compo_offline.errors import UserError
+from compo_offline.errors import ReportedError, UserError
 
 app = typer.Typer(
     name="compo",
@@ -53,7 +53,7 @@ F = TypeVar("F", bound=Callable[..., Any])
 
 
 def _user_errors(func: F) -> F:
-    """Turn a UserError into one line on stderr and exit code 2, without a traceback."""
+    """A UserError is one line on stderr and exit code 2, a ReportedError exit code 1."""
 
     @functools.wraps(func)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
@@ -62,6 +62,9 @@ def _user_errors(func: F) -> F:
         except UserError as err:
             typer.echo(f"error: {err}", err=True)
             raise typer.Exit(2) from None
+        except ReportedError as err:
+            typer.echo(f"error: {err}", err=True)
+            raise typer.Exit(1) from None
 
     return wrapper  # type: ignore[return-value]
 
@@ -190,9 +193,18 @@ def train(
         _sweep("train", args, resume=resume)
         return
     from compo_offline.config import compose
-    from compo_offline.train import run_train
+    from compo_offline.train import TrainingInterrupted, run_dir, run_train
 
-    result = run_train(compose("train", args), resume=resume)
+    cfg = compose("train", args)
+    try:
+        result = run_train(cfg, resume=resume)
+    except TrainingInterrupted as stopped:
+        typer.echo(
+            f"{stopped.signal_name}: stopped after update {stopped.step}; checkpoint saved in "
+            f"{run_dir(cfg)}; --resume continues",
+            err=True,
+        )
+        raise typer.Exit(130 if stopped.signal_name == "SIGINT" else 143) from None
     losses = ", ".join(f"{k} {v:.4g}" for k, v in result.final_losses.items())
     typer.echo(
         f"trained {result.steps} updates ({losses or 'already complete'}) in {result.run_dir}"

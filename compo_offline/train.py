@@ -9,18 +9,24 @@ function of the config:
         config.yaml  split.json  meta.json  metrics.csv  checkpoint.pt  policy.pt
 
 Checkpoints hold the networks, optimisers, target networks, the sampler's and torch's RNG states
-and the step, so `resume=True` continues bit for bit (on CPU). Ctrl-C saves a checkpoint.
+and the step, so `resume=True` continues bit for bit (on CPU). Ctrl-C (SIGINT) and SIGTERM (what
+Slurm sends before a time limit) finish the update in progress, save a checkpoint and stop; a
+second signal stops at once, and a resume starts from the last checkpoint saved.
 """
 
 from __future__ import annotations
 
 import csv
+import io
 import json
 import math
 import platform
+import signal
 import subprocess
+import threading
 import time
-from contextlib import nullcontext
+from collections.abc import Iterator
+from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass
 from importlib import metadata
 from pathlib import Path
@@ -33,18 +39,28 @@ from omegaconf import DictConfig, OmegaConf
 from compo_offline.algos import TensorBatch, algo_label, build_algorithm
 from compo_offline.config import differences, to_yaml
 from compo_offline.errors import UserError
-from compo_offline.io import atomic_write_text
+from compo_offline.io import FolderLock, atomic_write_bytes, atomic_write_text, full_disk_reported
 from compo_offline.resources import splits_dir
 from compo_offline.splits import Split, canonical_family, find_split_file, load_task_list
-from compo_offline.tasks import ACTION_DIM, OBS_DIM
+from compo_offline.tasks import ACTION_DIM, OBS_DIM, Task
 
 CHECKPOINT = "checkpoint.pt"
+CONFIG = "config.yaml"
 POLICY = "policy.pt"
 METRICS = "metrics.csv"
 
 
 class TrainingError(UserError):
     """A run that cannot start or continue: existing run, changed config, diverged losses."""
+
+
+class TrainingInterrupted(KeyboardInterrupt):
+    """SIGINT or SIGTERM stopped a run after a whole update; its checkpoint is saved."""
+
+    def __init__(self, signal_name: str, step: int) -> None:
+        super().__init__(f"{signal_name}: stopped after update {step}, checkpoint saved")
+        self.signal_name = signal_name
+        self.step = step
 
 
 @dataclass(frozen=True)
@@ -84,10 +100,21 @@ def resolve_split(cfg: Any) -> Split:
 
 
 def resolve_device(name: str) -> torch.device:
-    """`auto` is CUDA when available, else CPU."""
+    """`auto` is CUDA when available, else CPU; a device this machine lacks is a TrainingError."""
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(name)
+    device = torch.device(name)
+    if device.type == "cuda":
+        count = torch.cuda.device_count() if torch.cuda.is_available() else 0
+        if count == 0 or (device.index or 0) >= count:
+            build = f"CUDA {torch.version.cuda}" if torch.version.cuda else "a CPU-only build"
+            raise TrainingError(
+                f"device={name}: torch ({build}) sees {count} CUDA device(s); valid here: "
+                + ", ".join(["auto", "cpu", *(f"cuda:{i}" for i in range(count))])
+            )
+    if device.type == "mps" and not torch.backends.mps.is_available():
+        raise TrainingError(f"device={name}: MPS is not available here; valid here: auto, cpu")
+    return device
 
 
 # --- the run's files ---------------------------------------------------------------------------
@@ -126,13 +153,16 @@ def _comparable(cfg: Any) -> dict[str, Any]:
 
 
 def _prepare_run_dir(cfg: Any, directory: Path, split: Split, resume: bool) -> None:
-    """Refuse to overwrite a finished run or to resume with another config; write the run files."""
-    saved = directory / "config.yaml"
-    if saved.exists():
+    """Refuse to overwrite a run or to resume with another config; write the run files.
+
+    A run without a checkpoint (killed before its first) holds nothing to keep: it starts over.
+    """
+    saved = directory / CONFIG
+    if saved.exists() and (resume or (directory / CHECKPOINT).exists()):
         if not resume:
-            state = "finished" if (directory / POLICY).exists() else "unfinished"
+            state = "a finished" if (directory / POLICY).exists() else "an unfinished"
             raise TrainingError(
-                f"{directory} holds a {state} run; pass --resume to continue it up to "
+                f"{directory} holds {state} run; pass --resume to continue it up to "
                 "train.steps, or choose another seed or paths.runs"
             )
         changed = differences(_comparable(OmegaConf.load(saved)), _comparable(cfg))
@@ -181,9 +211,7 @@ def _save_checkpoint(directory: Path, agent: Any, sampler: Any, step: int) -> No
         "sampler_rng": json.dumps(sampler.rng_state()),
         "torch_rng": torch.get_rng_state(),
     }
-    tmp = directory / f".{CHECKPOINT}.tmp"
-    torch.save(state, tmp)
-    tmp.replace(directory / CHECKPOINT)
+    _save(state, directory / CHECKPOINT)
 
 
 def _load_checkpoint(directory: Path, agent: Any, sampler: Any, device: torch.device) -> int:
@@ -201,9 +229,14 @@ def _save_policy(directory: Path, cfg: Any, agent: Any) -> None:
         "action_dim": ACTION_DIM,
         "actor": agent.actor.state_dict(),
     }
-    tmp = directory / f".{POLICY}.tmp"
-    torch.save(state, tmp)
-    tmp.replace(directory / POLICY)
+    _save(state, directory / POLICY)
+
+
+def _save(state: dict[str, Any], path: Path) -> None:
+    """torch.save through memory: a full disk is then one clear error, the temporary removed."""
+    buffer = io.BytesIO()
+    torch.save(state, buffer)
+    atomic_write_bytes(path, buffer.getbuffer())
 
 
 class _Evaluator:
@@ -215,7 +248,7 @@ class _Evaluator:
         from compo_offline.envs import VectorEnv
 
         chosen = list(tasks)[: cfg.train.eval_tasks]
-        kwargs = {"horizon": cfg.env.horizon}
+        kwargs = {"horizon": cfg.env.horizon, "reward_shaping": cfg.env.reward_shaping}
         self._pool = VectorEnv(chosen, num_workers=min(2, len(chosen)), env_kwargs=kwargs)
         self._policy = Policy(agent, device)
         self._horizon = cfg.env.horizon
@@ -242,6 +275,60 @@ class _Evaluator:
 # --- training ------------------------------------------------------------------------------------
 
 
+class _StopRequest:
+    """The signal that asked the run to stop, if any (set by the handler, read between updates)."""
+
+    def __init__(self) -> None:
+        self.signal_name: str | None = None
+
+
+@contextmanager
+def _stop_between_updates() -> Iterator[_StopRequest]:
+    """Turn SIGINT and SIGTERM into a request the loop honours after a whole update.
+
+    An interrupt landing inside an update would leave the sampler, optimisers and networks at
+    different steps, and a checkpoint of that state could not resume bit for bit. The first
+    signal restores the previous handlers, so a second one stops at once (without a checkpoint).
+    Outside the main thread signals cannot be caught; there the defaults stay.
+    """
+    request = _StopRequest()
+    if threading.current_thread() is not threading.main_thread():
+        yield request
+        return
+    caught = (signal.SIGINT, signal.SIGTERM)
+    previous = {sig: signal.getsignal(sig) for sig in caught}
+
+    def restore() -> None:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+    def handler(signum: int, _frame: Any) -> None:
+        request.signal_name = signal.Signals(signum).name
+        restore()
+
+    for sig in caught:
+        signal.signal(sig, handler)
+    try:
+        yield request
+    finally:
+        restore()
+
+
+def _check_batch_memory(batch_size: int, opts: Any) -> None:
+    """Refuse a batch that cannot fit in memory: the sampler's arrays plus their tensors."""
+    from compo_offline.data.replay import available_memory
+
+    observation = OBS_DIM * np.dtype(opts.obs_dtype).itemsize
+    row = 2 * observation + 4 * (2 * OBS_DIM + ACTION_DIM + 3)
+    needed, available = 2 * batch_size * row, available_memory()
+    if available is not None and needed > available:
+        raise TrainingError(
+            f"train.batch_per_task={opts.batch_per_task}: a batch of {batch_size:,} rows needs "
+            f"about {needed / 2**30:.1f} GiB of memory, {available / 2**30:.1f} GiB is available; "
+            "lower train.batch_per_task"
+        )
+
+
 def _to_tensors(batch: Any, device: torch.device) -> TensorBatch:
     def tensor(x: np.ndarray, column: bool = False) -> torch.Tensor:
         t = torch.from_numpy(x).to(device, non_blocking=True).float()
@@ -258,16 +345,13 @@ def _to_tensors(batch: Any, device: torch.device) -> TensorBatch:
 
 def run_train(cfg: Any, *, resume: bool = False, progress: bool = True) -> TrainResult:
     """Train the configured agent; see the module docstring for what the run directory holds."""
-    from tqdm import tqdm
+    from compo_offline.data import find_task_file
 
-    from compo_offline.data import Sampler, find_task_file, load_tasks
-
-    opts = cfg.train
     split = resolve_split(cfg)
     directory = run_dir(cfg)
-    compositional = cfg.split is None and canonical_family(cfg.sampling.name) == "compositional"
-    expert = list(split.expert or ()) if compositional else []
-    expert_dataset = cfg.sampling.expert_dataset if compositional else cfg.dataset.name
+    # Any split with an `expert` list is the compositional mix, a published file included.
+    expert = list(split.expert or ())
+    expert_dataset = (cfg.sampling.expert_dataset or "expert") if expert else cfg.dataset.name
     missing = []
     for task in split.train:
         dataset = expert_dataset if task in expert else cfg.dataset.name
@@ -280,10 +364,31 @@ def run_train(cfg: Any, *, resume: bool = False, progress: bool = True) -> Train
             f"{len(missing)} train task(s) of the split have no data under {cfg.data.root}: "
             f"{', '.join(missing)}"
         )
-    if resume and not (directory / CHECKPOINT).exists():
-        raise TrainingError(f"nothing to resume: no {CHECKPOINT} in {directory}")
-    _prepare_run_dir(cfg, directory, split, resume)
+    if resume and not (directory / CHECKPOINT).exists() and not (directory / CONFIG).exists():
+        raise TrainingError(f"nothing to resume: {directory} holds no run; train without --resume")
+    # one process trains a run at a time; a full disk is one line
+    with FolderLock(directory, "run directory"), full_disk_reported(directory):
+        return _train(cfg, split, directory, expert, expert_dataset, resume, progress)
 
+
+def _train(
+    cfg: Any,
+    split: Split,
+    directory: Path,
+    expert: list[Task],
+    expert_dataset: str,
+    resume: bool,
+    progress: bool,
+) -> TrainResult:
+    from tqdm import tqdm
+
+    from compo_offline.data import Sampler, load_tasks
+
+    opts = cfg.train
+    resume = resume and (directory / CHECKPOINT).exists()  # killed before its first: start over
+    device = resolve_device(cfg.device)
+    _check_batch_memory(len(split.train) * opts.batch_per_task, opts)
+    _prepare_run_dir(cfg, directory, split, resume)
     if opts.threads is not None:
         torch.set_num_threads(opts.threads)
     replay = load_tasks(
@@ -299,7 +404,6 @@ def run_train(cfg: Any, *, resume: bool = False, progress: bool = True) -> Train
         raise TrainingError(
             f"observations have {replay.observations.shape[1]} dims; training needs {OBS_DIM}"
         )
-    device = resolve_device(cfg.device)
     batch_size = len(replay.tasks) * opts.batch_per_task
     sampler = Sampler(
         replay, batch_size=batch_size, balanced=opts.balanced, seed=cfg.seed, reuse=True
@@ -314,41 +418,43 @@ def run_train(cfg: Any, *, resume: bool = False, progress: bool = True) -> Train
     losses: dict[str, float] = {}
     bar = tqdm(total=opts.steps, initial=step, disable=not progress, unit="upd", dynamic_ncols=True)
     window_start, window_steps = time.perf_counter(), 0
-    try:
-        while step < opts.steps:
-            with autocast:
-                losses = agent.update(_to_tensors(sampler.sample(), device))
-            bad = {k: v for k, v in losses.items() if not math.isfinite(v)}
-            if bad:
-                raise TrainingError(
-                    f"training diverged at step {step + 1}: "
-                    + ", ".join(f"{k} = {v}" for k, v in bad.items())
-                    + f"; the last good checkpoint is kept in {directory / CHECKPOINT}"
-                )
-            step += 1
-            window_steps += 1
-            bar.update(1)
-            if metrics is None:
-                keys = [*losses, *(_Evaluator.KEYS if evaluator else ())]
-                metrics = MetricsLog(directory / METRICS, keys, step - 1 if resume else 0)
-            if evaluator is not None and step % opts.eval_every == 0:
-                losses = {**losses, **evaluator.evaluate(step)}
-            if step % opts.log_every == 0 or step == opts.steps:
-                rate = window_steps / max(time.perf_counter() - window_start, 1e-9)
-                metrics.write(step, losses, rate)
-                bar.set_postfix(
-                    {**{k: f"{v:.4g}" for k, v in losses.items()}, "upd/s": f"{rate:.1f}"}
-                )
-                window_start, window_steps = time.perf_counter(), 0
-            if step % opts.checkpoint_every == 0:
-                _save_checkpoint(directory, agent, sampler, step)
-    except KeyboardInterrupt:
-        _save_checkpoint(directory, agent, sampler, step)
-        raise
-    finally:
-        bar.close()
-        if evaluator is not None:
-            evaluator.close()
+    # A KeyboardInterrupt inside an update (a second Ctrl-C) saves nothing: its state is torn.
+    with _stop_between_updates() as stop:
+        try:
+            while step < opts.steps:
+                with autocast:
+                    losses = agent.update(_to_tensors(sampler.sample(), device))
+                bad = {k: v for k, v in losses.items() if not math.isfinite(v)}
+                if bad:
+                    raise TrainingError(
+                        f"training diverged at step {step + 1}: "
+                        + ", ".join(f"{k} = {v}" for k, v in bad.items())
+                        + f"; the last good checkpoint is kept in {directory / CHECKPOINT}"
+                    )
+                step += 1
+                window_steps += 1
+                bar.update(1)
+                if metrics is None:
+                    keys = [*losses, *(_Evaluator.KEYS if evaluator else ())]
+                    metrics = MetricsLog(directory / METRICS, keys, step - 1 if resume else 0)
+                if evaluator is not None and step % opts.eval_every == 0:
+                    losses = {**losses, **evaluator.evaluate(step)}
+                if step % opts.log_every == 0 or step == opts.steps:
+                    rate = window_steps / max(time.perf_counter() - window_start, 1e-9)
+                    metrics.write(step, losses, rate)
+                    bar.set_postfix(
+                        {**{k: f"{v:.4g}" for k, v in losses.items()}, "upd/s": f"{rate:.1f}"}
+                    )
+                    window_start, window_steps = time.perf_counter(), 0
+                if stop.signal_name and step < opts.steps:
+                    _save_checkpoint(directory, agent, sampler, step)
+                    raise TrainingInterrupted(stop.signal_name, step)
+                if step % opts.checkpoint_every == 0:
+                    _save_checkpoint(directory, agent, sampler, step)
+        finally:
+            bar.close()
+            if evaluator is not None:
+                evaluator.close()
     _save_checkpoint(directory, agent, sampler, step)
     _save_policy(directory, cfg, agent)
     return TrainResult(directory, step, losses)

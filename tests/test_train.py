@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+import re
 from pathlib import Path
 
 import pytest
@@ -158,25 +159,168 @@ def test_eval_every_logs_online_return_and_success(
     )
 
 
-def test_ctrl_c_saves_a_checkpoint(
+# Trains in a child process; the 8th update sends the process a signal after its batch is drawn.
+_SIGNAL_CHILD = """
+import os, signal, sys
+from compo_offline.algos import IQL
+from compo_offline.config import compose
+from compo_offline.train import run_train
+
+update, calls = IQL.update, [0]
+def signalled(self, batch):
+    calls[0] += 1
+    if calls[0] == 8:
+        os.kill(os.getpid(), getattr(signal, sys.argv[1]))
+    return update(self, batch)
+IQL.update = signalled
+try:
+    run_train(compose("train", sys.argv[2:]), progress=False)
+except KeyboardInterrupt as stopped:
+    sys.exit(f"stopped: {stopped}")
+"""
+
+
+@pytest.mark.parametrize("name", ["SIGINT", "SIGTERM"])
+def test_a_signal_saves_the_whole_update_and_resumes_bit_for_bit(
+    data_root: Path, split_file: Path, tmp_path: Path, name: str
+) -> None:
+    import os
+    import subprocess
+    import sys
+
+    common = ["algo=iql", "train.steps=20"]
+    once = run_train(config(data_root, tmp_path / "once", split_file, *common), progress=False)
+    cfg = config(data_root, tmp_path / "stopped", split_file, *common)
+    overrides = [f"data.root={data_root}", f"paths.runs={tmp_path / 'stopped'}",
+                 f"split={split_file}", "train.batch_per_task=16", "train.log_every=5",
+                 "train.checkpoint_every=10", *common]  # fmt: skip
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parent.parent)}
+    child = subprocess.run(
+        [sys.executable, "-c", _SIGNAL_CHILD, name, *overrides],
+        capture_output=True, text=True, env=env, timeout=120, check=False,
+    )  # fmt: skip
+    assert child.returncode == 1, child.stderr
+    assert torch.load(run_dir(cfg) / "checkpoint.pt", weights_only=True)["step"] == 8
+    assert f"stopped: {name}: stopped after update 8" in child.stderr
+    resumed = run_train(cfg, resume=True, progress=False)
+    a, b = _agent_state(once.run_dir), _agent_state(resumed.run_dir)
+    assert a.keys() == b.keys()
+    for key in a:
+        for tensor_key, value in _tensors(a[key]):
+            assert torch.equal(value, dict(_tensors(b[key]))[tensor_key]), (key, tensor_key)
+    losses = [{k: v for k, v in r.items() if k != "updates_per_s"} for r in _metrics(once.run_dir)]
+    assert losses == [
+        {k: v for k, v in r.items() if k != "updates_per_s"} for r in _metrics(resumed.run_dir)
+    ]
+
+
+def _tensors(state: object, prefix: str = ""):
+    if isinstance(state, dict):
+        for key, value in state.items():
+            yield from _tensors(value, f"{prefix}{key}.")
+    elif isinstance(state, torch.Tensor):
+        yield prefix, state
+
+
+def _metrics(directory: Path) -> list[dict[str, str]]:
+    with (directory / "metrics.csv").open() as f:
+        return list(csv.DictReader(f))
+
+
+def test_a_split_file_with_expert_tasks_trains_on_the_compositional_mix(
+    data_root: Path, tmp_path: Path
+) -> None:
+    from tests.data.synthetic_data import RUN_TASKS, write_task
+
+    # the expert task has only expert data, the other train task only warmstart data
+    write_task(data_root, "warmstart", RUN_TASKS[1], count=4, first_seed=50)
+    path = tmp_path / "published.json"
+    train, test = [t.to_list() for t in RUN_TASKS[:2]], [RUN_TASKS[2].to_list()]
+    path.write_text(json.dumps({"train": train, "test": test, "expert": train[:1]}))
+    cfg = config(data_root, tmp_path, path, "dataset=warmstart", "sampling=compositional",
+                 "train.steps=3")  # fmt: skip
+    result = run_train(cfg, progress=False)
+    assert result.steps == 3
+    saved = json.loads((result.run_dir / "split.json").read_text())
+    assert saved["expert"] == train[:1]
+
+
+def test_a_second_process_on_a_run_directory_is_refused(
     data_root: Path, split_file: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import os
+
+    from compo_offline.algos import BC
+    from compo_offline.errors import UserError
+
+    cfg = config(data_root, tmp_path, split_file, "train.steps=4", "train.checkpoint_every=1")
+    update, calls, refused = BC.update, [0], []
+
+    def with_a_second_writer(self, batch):
+        calls[0] += 1
+        if calls[0] == 2:  # after the first checkpoint, a second process resumes the same run
+            with pytest.raises(UserError) as err:
+                run_train(cfg, resume=True, progress=False)
+            refused.append(str(err.value))
+        return update(self, batch)
+
+    monkeypatch.setattr(BC, "update", with_a_second_writer)
+    run_train(cfg, progress=False)
+    assert refused and f"is in use by another compo process (pid {os.getpid()})" in refused[0]
+
+
+@pytest.mark.parametrize("resume", [False, True])
+def test_a_run_killed_before_its_first_checkpoint_starts_over(
+    data_root: Path, split_file: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, resume: bool
 ) -> None:
     from compo_offline.algos import BC
 
-    calls = {"n": 0}
-    update = BC.update
+    update, calls = BC.update, [0]
 
-    def interrupted(self, batch):
-        calls["n"] += 1
-        if calls["n"] == 8:
-            raise KeyboardInterrupt
+    def killed(self, batch):
+        calls[0] += 1
+        if calls[0] == 7:  # after metrics rows, before the first checkpoint (step 10)
+            raise SystemExit(137)
         return update(self, batch)
 
-    monkeypatch.setattr(BC, "update", interrupted)
-    cfg = config(data_root, tmp_path, split_file, "train.steps=20")
-    with pytest.raises(KeyboardInterrupt):
+    cfg = config(data_root, tmp_path, split_file, "train.steps=12")
+    monkeypatch.setattr(BC, "update", killed)
+    with pytest.raises(SystemExit):
         run_train(cfg, progress=False)
-    state = torch.load(run_dir(cfg) / "checkpoint.pt", weights_only=True)
-    assert state["step"] == 7
+    assert (run_dir(cfg) / "config.yaml").exists() and not (run_dir(cfg) / "checkpoint.pt").exists()
     monkeypatch.setattr(BC, "update", update)
-    assert run_train(cfg, resume=True, progress=False).steps == 20
+    assert run_train(cfg, resume=resume, progress=False).steps == 12
+    with (run_dir(cfg) / "metrics.csv").open() as f:
+        assert [int(r["step"]) for r in csv.DictReader(f)] == [5, 10, 12]
+    with pytest.raises(TrainingError, match="holds a finished run"):
+        run_train(cfg, progress=False)
+
+
+def test_resume_of_a_run_that_never_started_says_how(
+    data_root: Path, split_file: Path, tmp_path: Path
+) -> None:
+    cfg = config(data_root, tmp_path, split_file, "train.steps=4")
+    with pytest.raises(TrainingError, match="holds no run; train without --resume"):
+        run_train(cfg, resume=True, progress=False)
+
+
+@pytest.mark.parametrize(
+    ("override", "message"),
+    [
+        ("train.batch_per_task=100000000", r"train.batch_per_task=100000000: a batch of 200,000,000 rows needs about [\d.]+ GiB"),
+        ("train.cache_dir=/proc/nope", "cannot write the cache folder (cache_dir) /proc/nope: "),
+        ("device=cuda:7", "device=cuda:7: torch .* sees \\d+ CUDA device\\(s\\); valid here: auto, cpu"),
+    ],
+)  # fmt: skip
+def test_impossible_resources_are_one_line_before_anything_is_written(
+    data_root: Path, split_file: Path, tmp_path: Path, override: str, message: str
+) -> None:
+    from compo_offline.errors import UserError
+
+    cfg = config(data_root, tmp_path, split_file, "train.steps=2", override)
+    with pytest.raises(UserError) as err:
+        run_train(cfg, progress=False)
+    assert re.search(message, str(err.value)) or message in str(err.value), err.value
+    assert "\n" not in str(err.value)
+    if "cache_dir" not in override:
+        assert not (run_dir(cfg) / "config.yaml").exists()
