@@ -1,0 +1,334 @@
+"""A scripted expert for the 256 tasks: reactive waypoints, damped-least-squares joint deltas.
+
+The controller is composed from the task's elements: the object gives the grasp point, the
+obstacle a route, the objective the finish. It keeps no state between steps: the phase (reach,
+close, carry, finish) is decided from the observation alone, so an env that the pool resets in
+the same step needs nothing reset here, and a grasp that slips is simply tried again.
+
+What it reads beyond the observation (object pose, grip-site position, finger positions and
+finger velocities, and the arm's joint angles as atan2(sin, cos) of the proprio block):
+- the task of each env, named at construction, for the fixed positions of the obstacle, goal
+  and fixtures (`compo_offline.envs.models`);
+- for the Jacobian, a kinematic copy of each robot: the compiled model of the robot's
+  `<robot>_Box_None_PickPlace` task, built once per robot and process. Its arm joints are set
+  from the observation, then `mj_kinematics`, `mj_comPos` and `mj_jacSite` give the Jacobian
+  of the grip site, which only the arm's kinematics decide. No env's model or data is read.
+
+Actions: the site motion towards the phase's target (a position, and the gripper pointing down
+with its fingers closing along world y) is turned into joint deltas by damped least squares,
+then into actions `dq / 0.05` (the env's rad per unit action), scaled down together so that none
+exceeds 1; the gripper entry is +1 to close and −1 to open.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from functools import cache
+from typing import Any, Final
+
+import numpy as np
+import numpy.typing as npt
+
+from compo_offline.envs.models import (
+    BIN1_POS,
+    BIN2_POS,
+    OBJECTS,
+    OBSTACLE_POSES,
+    OBSTACLES,
+    SHELF_POS,
+    TRASHCAN_POS,
+    ElementShape,
+)
+from compo_offline.errors import UserError
+from compo_offline.tasks import ACTION_DIM, Task, observation_layout
+
+JOINT_DELTA: Final = 0.05  # rad per unit action (the env's JOINT_POSITION output range)
+OPEN_FINGER: Final = 0.0115  # left finger joint, opened (its actuator range ends here)
+EMPTY_FINGER: Final = -0.0115  # left finger joint, closed on nothing
+TABLE_Z: Final = BIN1_POS[2] + 0.02  # top of both tables
+# the grip site pointing down, fingers closing along world y (the pose at reset)
+SITE_ROTATION: Final = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+POSITION_GAIN: Final = 4.0  # asked-for site motion per metre of position error
+ROTATION_GAIN: Final = 0.5  # asked-for rotation per radian of orientation error
+DAMPING: Final = 0.05  # damped least squares λ
+SHELF_PITCH: Final = math.radians(60)
+MAX_STEP: Final = 0.03  # metres of site motion asked for in one step, at most
+HOVER: Final = 0.06  # height above the grasp point from which the gripper descends
+CLEARANCE: Final = 0.03  # margin over walls, rims and fixtures
+
+
+class ScriptedError(UserError):
+    """Bad settings for the scripted expert (noise, tasks or observations)."""
+
+
+@dataclass(frozen=True)
+class TaskScript:
+    """The waypoints of one task, all in world coordinates.
+
+    `grasp` is the grip site's place relative to the object's origin (object frame); `below`
+    how far the held object reaches below its origin; `carry_z` the object origin's height for
+    moving to the goal; `finish` the object origin's target; `release` whether to open there.
+    """
+
+    task: Task
+    grasp: tuple[float, float, float]
+    carry_pitch: float  # tilt of the approach axis towards +y while carrying
+    below: float
+    carry_z: float
+    finish: tuple[float, float, float]
+    release: bool
+    wall_detour_x: float | None  # GoalWall: pass the wall with the object origin at this x
+
+    def done(self, obj: np.ndarray, site: np.ndarray) -> bool:
+        """Whether the object is where the objective wants it (the env then pays reward 1)."""
+        x, y, z = obj
+        objective = self.task.objective
+        if objective == "PickPlace":
+            bx, by, bz = BIN2_POS["PickPlace"]
+            return abs(x - bx) < 0.18 and abs(y - by) < 0.15 and z < bz + 0.1
+        if objective == "Push":
+            return math.hypot(x - self.finish[0], y - self.finish[1]) < 0.02
+        if objective == "Shelf":
+            return SHELF_POS[1] - 0.13 < y and SHELF_POS[2] + 0.15 < z < SHELF_POS[2] + 0.29
+        cx, cy, cz = TRASHCAN_POS
+        return abs(x - cx) < 0.07 and abs(y - cy) < 0.07 and z < cz + 0.1
+
+    def carry_target(self, obj: np.ndarray) -> np.ndarray:
+        """Where the held object's origin goes next: up, along the route, then to the finish."""
+        fx, fy, fz = self.finish
+        x, y, z = obj
+        if self.wall_detour_x is not None:
+            wall_y = OBSTACLE_POSES["GoalWall"][0][1]
+            if y < wall_y + OBJECTS[self.task.object].horizontal_radius + CLEARANCE:
+                # the wall's far end first, then along it
+                if x < self.wall_detour_x - 0.015:
+                    return np.array([self.wall_detour_x, y, self.carry_z])
+                fx, fy = self.wall_detour_x, max(fy, wall_y + 0.1)
+        far = math.hypot(fx - x, fy - y) > 0.02
+        if far:
+            if z < self.carry_z - 0.02 and math.hypot(fx - x, fy - y) > 0.05:
+                return np.array([x, y, self.carry_z])  # lift before moving
+            return np.array([fx, fy, self.carry_z])
+        return np.array([fx, fy, fz])
+
+
+def _reach_below(shape: ElementShape, grasp: tuple[float, float, float], pitch: float) -> float:
+    """How far the object, held at `grasp` with the hand pitched by `pitch`, reaches below the
+    object's origin (its bounding box's lowest corner)."""
+    hr = shape.horizontal_radius
+    corners = np.array(list(itertools.product((-hr, hr), (-hr, hr), (shape.bottom, shape.top))))
+    turned = (corners - grasp) @ _about_x(pitch).T + grasp
+    return float(-turned[:, 2].min())
+
+
+def task_script(task: Task) -> TaskScript:
+    """Compose the script of `task` from its object, obstacle and objective."""
+    shape = OBJECTS[task.object]
+    rest_z = TABLE_Z - shape.bottom  # the object origin's height on a table
+    objective = task.objective
+    grasp = {
+        "Box": (0.0, 0.0, 0.005),
+        # one finger inside the cup, one outside, on the wall facing the robot
+        "Hollowbox": (0.0, -0.03, 0.035),
+        # a short chord of the disc near its rim (the stem stands under the disc's centre)
+        "Plate": (-0.05, 0.0, 0.02),
+        # the top disc near its rim: the disc hides the bar from above
+        "Dumbbell": (-0.03, 0.0, 0.045),
+    }[task.object]
+    below = _reach_below(shape, grasp, 0.0)
+    # what the carried object must clear: table 2's walls, the can, the GoalWall
+    tops = [BIN2_POS["PickPlace"][2] + 0.1]
+    if objective == "Trashcan":
+        tops.append(TRASHCAN_POS[2] + 0.16)
+    carry_z = max(tops) + CLEARANCE + below
+    release = False
+    pitch = 0.0
+    if objective == "PickPlace":
+        bx, by, _ = BIN2_POS[objective]
+        finish = (bx, by, rest_z + 0.015)
+    elif objective == "Push":
+        bx, by, _ = BIN2_POS[objective]
+        carry_z = rest_z + 0.01
+        finish = (bx, by, carry_z)
+    elif objective == "Shelf":
+        shelf_floor = SHELF_POS[2] + 0.145
+        # an upright hand's wrist would hit the shelf's top block: tilt it towards the shelf
+        pitch = SHELF_PITCH
+        below = _reach_below(shape, grasp, pitch)
+        carry_z = shelf_floor + 0.015 + below
+        finish = (SHELF_POS[0], SHELF_POS[1] - 0.1, carry_z)
+    else:
+        release = True
+        cx, cy, _ = TRASHCAN_POS
+        finish = (cx, cy, carry_z)
+    detour = None
+    if task.obstacle == "GoalWall":
+        (wx, _, _), half = OBSTACLE_POSES["GoalWall"], OBSTACLES["GoalWall"].geoms[0]
+        wall_end = wx + half.pos[0] + half.size[0]
+        detour = wall_end + shape.horizontal_radius + CLEARANCE
+    return TaskScript(task, grasp, pitch, below, carry_z, finish, release, detour)
+
+
+@cache
+def _kinematics(robot: str) -> tuple[Any, Any, npt.NDArray[np.int64], npt.NDArray[np.int64], int]:
+    """(model, data, arm qpos addresses, arm dof addresses, grip site id) of a copy of `robot`."""
+    import mujoco
+
+    from compo_offline.envs.models import compile_task
+
+    model, parts = compile_task(Task(robot, "Box", "None", "PickPlace"))
+    joints = [model.joint(n) for n in parts["robot"].joints]
+    qpos = np.array([j.qposadr[0] for j in joints])
+    dofs = np.array([j.dofadr[0] for j in joints])
+    site = model.site(parts["gripper"].important_sites["grip_site"]).id
+    return model, mujoco.MjData(model), qpos, dofs, site
+
+
+def site_jacobian(robot: str, joint_angles: npt.ArrayLike) -> tuple[np.ndarray, np.ndarray]:
+    """The grip site's 6×7 Jacobian (translation rows, then rotation) and its rotation matrix."""
+    import mujoco
+
+    model, data, qpos, dofs, site = _kinematics(robot)
+    data.qpos[qpos] = joint_angles
+    mujoco.mj_kinematics(model, data)
+    mujoco.mj_comPos(model, data)
+    jacp, jacr = np.zeros((3, model.nv)), np.zeros((3, model.nv))
+    mujoco.mj_jacSite(model, data, jacp, jacr, site)
+    jac = np.vstack([jacp[:, dofs], jacr[:, dofs]])
+    return jac, data.site_xmat[site].reshape(3, 3).copy()
+
+
+def _quat_matrix(xyzw: np.ndarray) -> np.ndarray:
+    x, y, z, w = xyzw / np.linalg.norm(xyzw)
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def _about_x(angle: float) -> np.ndarray:
+    c, s = math.cos(angle), math.sin(angle)
+    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+
+
+def joint_action(
+    robot: str,
+    joint_angles: np.ndarray,
+    site: np.ndarray,
+    target: np.ndarray,
+    target_rotation: np.ndarray,
+) -> np.ndarray:
+    """The 7 arm actions that move the grip site towards a position and rotation."""
+    jac, rotation = site_jacobian(robot, joint_angles)
+    step = POSITION_GAIN * (target - site)
+    # height and travel are capped apart, so that a long travel does not drown a height error
+    # (a held object's weight makes the arm sag)
+    norm = float(np.linalg.norm(step[:2]))
+    if norm > MAX_STEP:
+        step[:2] *= MAX_STEP / norm
+    step[2] = min(max(step[2], -MAX_STEP), MAX_STEP)
+    # orientation error: ½ Σ rᵢ × r*ᵢ over the columns
+    turn = 0.5 * np.cross(rotation.T, target_rotation.T).sum(axis=0)
+    twist = np.concatenate([step, ROTATION_GAIN * turn])
+    dq = jac.T @ np.linalg.solve(jac @ jac.T + DAMPING**2 * np.eye(6), twist)
+    action = dq / JOINT_DELTA
+    peak = float(np.abs(action).max())
+    return action / peak if peak > 1.0 else action
+
+
+class ScriptedExpert:
+    """A batched scripted policy over a fixed list of tasks: `act(obs)` as a trained policy's.
+
+    Args:
+        tasks: the task of each env, in batch order (names, 4-sequences or Tasks).
+        noise: standard deviation of Gaussian noise added to every action entry (then clipped
+            to [-1, 1]); 0 gives the deterministic expert.
+        seed: seed of the noise generator (`np.random.default_rng`).
+    """
+
+    def __init__(
+        self,
+        tasks: Sequence[str | Sequence[str | None] | Task],
+        *,
+        noise: float = 0.0,
+        seed: int | None = None,
+    ) -> None:
+        if not (isinstance(noise, (int, float)) and math.isfinite(noise) and noise >= 0):
+            raise ScriptedError(f"noise must be a finite number >= 0, got {noise!r}")
+        self.tasks = [Task.parse(t) for t in tasks]
+        if not self.tasks:
+            raise ScriptedError("ScriptedExpert needs at least one task")
+        self.noise = float(noise)
+        self._rng = np.random.default_rng(seed)
+        self._scripts = [task_script(t) for t in self.tasks]
+
+    def act(self, obs: npt.ArrayLike) -> npt.NDArray[np.float32]:
+        """Actions (N, 8) in [-1, 1] for observations (N, 93) or (N, 77) of the tasks in order."""
+        batch = np.asarray(obs, dtype=np.float64)
+        dims = {observation_layout(True).dim: True, observation_layout(False).dim: False}
+        if batch.ndim != 2 or batch.shape[0] != len(self.tasks) or batch.shape[1] not in dims:
+            raise ScriptedError(
+                f"observations have shape {batch.shape}; expected ({len(self.tasks)}, 93) "
+                "or (n, 77), one row per task"
+            )
+        layout = observation_layout(dims[batch.shape[1]])
+        actions = np.stack(
+            [
+                _act_one(script, row, layout.fields)
+                for script, row in zip(self._scripts, batch, strict=True)
+            ]
+        )
+        if self.noise > 0:
+            actions = actions + self._rng.normal(0.0, self.noise, actions.shape)
+        return np.clip(actions, -1.0, 1.0).astype(np.float32)
+
+    __call__ = act
+
+
+def _act_one(script: TaskScript, row: np.ndarray, fields: dict[str, slice]) -> np.ndarray:
+    obj = row[fields["obj_pos"]]
+    site = row[fields["robot0_eef_pos"]]
+    angles = np.arctan2(row[fields["robot0_joint_pos_sin"]], row[fields["robot0_joint_pos_cos"]])
+    finger = float(row[fields["robot0_gripper_qpos"]][0])
+    finger_speed = abs(float(row[fields["robot0_gripper_qvel"]][0]))
+    grasp_point = obj + _quat_matrix(row[fields["obj_quat"]]) @ np.array(script.grasp)
+    error = grasp_point - site
+    at_grasp = float(np.linalg.norm(error[:2])) < 0.01 and abs(error[2]) < 0.012
+    something_held = EMPTY_FINGER + 0.002 < finger < OPEN_FINGER - 0.004
+    holding = float(np.linalg.norm(error)) < 0.025 and something_held and finger_speed < 0.01
+
+    pitch = 0.0
+    if script.done(obj, site):
+        if script.release:
+            target, grip = site + np.array([0.0, 0.0, 0.05]), -1.0
+        else:
+            target, grip = site, 1.0
+    elif holding:
+        goal = script.carry_target(obj)
+        target, grip = site + (goal - obj), 1.0
+        pitch = script.carry_pitch
+        if script.release and float(np.linalg.norm(np.array(script.finish) - obj)) < 0.015:
+            grip = -1.0
+    elif at_grasp:
+        target, grip = grasp_point, 1.0
+    else:
+        grip = -1.0
+        hover = grasp_point + np.array([0.0, 0.0, HOVER])
+        opened = finger > OPEN_FINGER - 0.001
+        if float(np.linalg.norm(error[:2])) > 0.01 or not opened:
+            target = hover
+            if site[2] < grasp_point[2] + HOVER - 0.01:
+                target = np.array([site[0], site[1], hover[2]])  # up first, then across
+        else:
+            target = grasp_point
+    action = np.zeros(ACTION_DIM)
+    rotation = _about_x(pitch) @ SITE_ROTATION
+    action[:7] = joint_action(script.task.robot, angles, site, target, rotation)
+    action[7] = grip
+    return action
