@@ -33,6 +33,7 @@ import numpy as np
 import numpy.typing as npt
 
 from compo_offline.envs.models import (
+    BIN1_HALF,
     BIN1_POS,
     BIN2_POS,
     OBJECTS,
@@ -51,11 +52,16 @@ EMPTY_FINGER: Final = -0.0115  # left finger joint, closed on nothing
 TABLE_Z: Final = BIN1_POS[2] + 0.02  # top of both tables
 # the grip site pointing down, fingers closing along world y (the pose at reset)
 SITE_ROTATION: Final = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+DOWN: Final = np.array([0.0, 0.0, -1.0])
 POSITION_GAIN: Final = 4.0  # asked-for site motion per metre of position error
 ROTATION_GAIN: Final = 0.5  # asked-for rotation per radian of orientation error
 DAMPING: Final = 0.05  # damped least squares λ
-SHELF_PITCH: Final = math.radians(60)
+PLATE_TILT: Final = math.radians(60)  # about x
+DUMBBELL_TILT: Final = math.radians(70)  # about y
+SHELF_PITCH: Final = math.radians(60)  # the hand towards the shelf, about x
 MAX_STEP: Final = 0.03  # metres of site motion asked for in one step, at most
+FINGER_REACH: Final = 0.02  # how far the fingertips reach below the grip site
+ALIGNED: Final = math.radians(10)  # the hand's tilt error under which it may take the object
 HOVER: Final = 0.06  # height above the grasp point from which the gripper descends
 CLEARANCE: Final = 0.03  # margin over walls, rims and fixtures
 
@@ -68,19 +74,22 @@ class ScriptedError(UserError):
 class TaskScript:
     """The waypoints of one task, all in world coordinates.
 
-    `grasp` is the grip site's place relative to the object's origin (object frame); `below`
+    `grasp` is the grip site's place relative to the object's origin (object frame), reached
+    along the approach axis of `grasp_tilt` (the fingers' direction); `below`
     how far the held object reaches below its origin; `carry_z` the object origin's height for
     moving to the goal; `finish` the object origin's target; `release` whether to open there.
     """
 
     task: Task
     grasp: tuple[float, float, float]
-    carry_pitch: float  # tilt of the approach axis towards +y while carrying
+    grasp_tilt: np.ndarray  # rotation of the hand from upright (world frame) to take the object
+    carry_tilt: np.ndarray  # the same, while carrying
     below: float
     carry_z: float
     finish: tuple[float, float, float]
     release: bool
     wall_detour_x: float | None  # GoalWall: pass the wall with the object origin at this x
+    over_z: float | None  # ObjectWall, ObjectDoor: the grip site's height for reaching over it
 
     def done(self, obj: np.ndarray, site: np.ndarray) -> bool:
         """Whether the object is where the objective wants it (the env then pays reward 1)."""
@@ -115,13 +124,24 @@ class TaskScript:
         return np.array([fx, fy, fz])
 
 
-def _reach_below(shape: ElementShape, grasp: tuple[float, float, float], pitch: float) -> float:
-    """How far the object, held at `grasp` with the hand pitched by `pitch`, reaches below the
-    object's origin (its bounding box's lowest corner)."""
+def _wall_extent(obstacle: str) -> tuple[float, float, float]:
+    """(plane, far end, top) of an obstacle: its x (object walls) or y (GoalWall) plane in the
+    world, the world x where the GoalWall ends, and the height of its top."""
+    (px, py, pz), _ = OBSTACLE_POSES[obstacle]
+    geom = OBSTACLES[obstacle].geoms[0]
+    top = pz + geom.pos[2] + geom.size[2]
+    if obstacle == "GoalWall":
+        return py, px + geom.pos[0] + geom.size[0], top
+    return px, math.inf, top
+
+
+def _reach_below(shape: ElementShape, grasp: tuple[float, float, float], turn: np.ndarray) -> float:
+    """How far the object, turned by `turn` about the point `grasp`, reaches below its origin
+    (the lowest corner of its bounding box)."""
     hr = shape.horizontal_radius
     corners = np.array(list(itertools.product((-hr, hr), (-hr, hr), (shape.bottom, shape.top))))
-    turned = (corners - grasp) @ _about_x(pitch).T + grasp
-    return float(-turned[:, 2].min())
+    turned = (np.vstack([np.zeros(3), corners]) - grasp) @ turn.T
+    return float(turned[0, 2] - turned[1:, 2].min())
 
 
 def task_script(task: Task) -> TaskScript:
@@ -129,23 +149,15 @@ def task_script(task: Task) -> TaskScript:
     shape = OBJECTS[task.object]
     rest_z = TABLE_Z - shape.bottom  # the object origin's height on a table
     objective = task.objective
-    grasp = {
-        "Box": (0.0, 0.0, 0.005),
-        # one finger inside the cup, one outside, on the wall facing the robot
-        "Hollowbox": (0.0, -0.03, 0.035),
-        # a short chord of the disc near its rim (the stem stands under the disc's centre)
-        "Plate": (-0.05, 0.0, 0.02),
-        # the top disc near its rim: the disc hides the bar from above
-        "Dumbbell": (-0.03, 0.0, 0.045),
-    }[task.object]
-    below = _reach_below(shape, grasp, 0.0)
+    grasp, grasp_tilt = GRASPS[task.object]
+    carry_tilt = grasp_tilt
+    below = _reach_below(shape, grasp, np.eye(3))
     # what the carried object must clear: table 2's walls, the can, the GoalWall
     tops = [BIN2_POS["PickPlace"][2] + 0.1]
     if objective == "Trashcan":
         tops.append(TRASHCAN_POS[2] + 0.16)
     carry_z = max(tops) + CLEARANCE + below
     release = False
-    pitch = 0.0
     if objective == "PickPlace":
         bx, by, _ = BIN2_POS[objective]
         finish = (bx, by, rest_z + 0.015)
@@ -156,8 +168,9 @@ def task_script(task: Task) -> TaskScript:
     elif objective == "Shelf":
         shelf_floor = SHELF_POS[2] + 0.145
         # an upright hand's wrist would hit the shelf's top block: tilt it towards the shelf
-        pitch = SHELF_PITCH
-        below = _reach_below(shape, grasp, pitch)
+        if task.object in ("Box", "Hollowbox"):
+            carry_tilt = _turn(0, SHELF_PITCH)
+        below = _reach_below(shape, grasp, carry_tilt @ grasp_tilt.T)
         carry_z = shelf_floor + 0.015 + below
         finish = (SHELF_POS[0], SHELF_POS[1] - 0.1, carry_z)
     else:
@@ -166,10 +179,17 @@ def task_script(task: Task) -> TaskScript:
         finish = (cx, cy, carry_z)
     detour = None
     if task.obstacle == "GoalWall":
-        (wx, _, _), half = OBSTACLE_POSES["GoalWall"], OBSTACLES["GoalWall"].geoms[0]
-        wall_end = wx + half.pos[0] + half.size[0]
-        detour = wall_end + shape.horizontal_radius + CLEARANCE
-    return TaskScript(task, grasp, pitch, below, carry_z, finish, release, detour)
+        # dragged low (Push), the arm passes the wall's end only with the hand well beyond it
+        margin = 0.08 if objective == "Push" else CLEARANCE
+        table_edge = BIN1_POS[0] + BIN1_HALF[0] - 0.015  # inside table 1's rim
+        hr = shape.horizontal_radius
+        detour = min(_wall_extent("GoalWall")[1] + hr + margin, table_edge - hr)
+    over_z = None
+    if task.obstacle in ("ObjectWall", "ObjectDoor"):
+        over_z = _wall_extent(task.obstacle)[2] + CLEARANCE + FINGER_REACH
+    return TaskScript(
+        task, grasp, grasp_tilt, carry_tilt, below, carry_z, finish, release, detour, over_z
+    )
 
 
 @cache
@@ -212,20 +232,43 @@ def _quat_matrix(xyzw: np.ndarray) -> np.ndarray:
     )
 
 
-def _about_x(angle: float) -> np.ndarray:
+def _turn(axis: int, angle: float) -> np.ndarray:
+    """The rotation by `angle` about world axis `axis` (0: x, 1: y, 2: z)."""
     c, s = math.cos(angle), math.sin(angle)
-    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+    i, j = [k for k in range(3) if k != axis]
+    turn = np.eye(3)
+    turn[i, i], turn[i, j], turn[j, i], turn[j, j] = c, -s, s, c
+    return turn if axis != 1 else turn.T
+
+
+# Per object: the grip site's place on it (object frame) and the hand's tilt from upright.
+GRASPS: Final[dict[str, tuple[tuple[float, float, float], np.ndarray]]] = {
+    "Box": ((0.0, 0.0, 0.005), np.eye(3)),
+    # one finger inside the cup, one outside, on the wall facing the robot
+    "Hollowbox": ((0.0, -0.03, 0.035), np.eye(3)),
+    # the disc's rim, pinched from the robot's side: the hand tilted towards +y slides one finger
+    # under the disc, the other over it (the disc is wider than the open fingers)
+    "Plate": ((0.0, -0.035, 0.025), _turn(0, PLATE_TILT)),
+    # the bar between the discs, from the robot's side with the hand near horizontal (the discs
+    # are wider than the open fingers)
+    "Dumbbell": ((0.0, 0.0, 0.0), _turn(1, -DUMBBELL_TILT)),
+}
+
+
+def _angle(a: np.ndarray, b: np.ndarray) -> float:
+    """The angle of the rotation between two rotation matrices."""
+    return math.acos(min(1.0, max(-1.0, (float(np.trace(a.T @ b)) - 1.0) / 2.0)))
 
 
 def joint_action(
-    robot: str,
-    joint_angles: np.ndarray,
+    jac: np.ndarray,
+    rotation: np.ndarray,
     site: np.ndarray,
     target: np.ndarray,
     target_rotation: np.ndarray,
 ) -> np.ndarray:
-    """The 7 arm actions that move the grip site towards a position and rotation."""
-    jac, rotation = site_jacobian(robot, joint_angles)
+    """The 7 arm actions that move the grip site (Jacobian `jac`, rotation matrix `rotation`)
+    towards a position and a rotation."""
     step = POSITION_GAIN * (target - site)
     # height and travel are capped apart, so that a long travel does not drown a height error
     # (a held object's weight makes the arm sag)
@@ -295,16 +338,21 @@ def _act_one(script: TaskScript, row: np.ndarray, fields: dict[str, slice]) -> n
     obj = row[fields["obj_pos"]]
     site = row[fields["robot0_eef_pos"]]
     angles = np.arctan2(row[fields["robot0_joint_pos_sin"]], row[fields["robot0_joint_pos_cos"]])
+    jac, site_rotation = site_jacobian(script.task.robot, angles)
     finger = float(row[fields["robot0_gripper_qpos"]][0])
     finger_speed = abs(float(row[fields["robot0_gripper_qvel"]][0]))
     grasp_point = obj + _quat_matrix(row[fields["obj_quat"]]) @ np.array(script.grasp)
     error = grasp_point - site
-    at_grasp = float(np.linalg.norm(error[:2])) < 0.01 and abs(error[2]) < 0.012
+    approach = script.grasp_tilt @ DOWN
+    depth = float(error @ approach)
+    lateral = float(np.linalg.norm(error - depth * approach))
+    at_grasp = lateral < 0.01 and abs(depth) < 0.012
     something_held = EMPTY_FINGER + 0.002 < finger < OPEN_FINGER - 0.004
     holding = float(np.linalg.norm(error)) < 0.025 and something_held and finger_speed < 0.01
 
-    pitch = 0.0
+    tilt = script.grasp_tilt
     if script.done(obj, site):
+        tilt = script.carry_tilt
         if script.release:
             target, grip = site + np.array([0.0, 0.0, 0.05]), -1.0
         else:
@@ -312,23 +360,28 @@ def _act_one(script: TaskScript, row: np.ndarray, fields: dict[str, slice]) -> n
     elif holding:
         goal = script.carry_target(obj)
         target, grip = site + (goal - obj), 1.0
-        pitch = script.carry_pitch
+        tilt = script.carry_tilt
         if script.release and float(np.linalg.norm(np.array(script.finish) - obj)) < 0.015:
             grip = -1.0
     elif at_grasp:
         target, grip = grasp_point, 1.0
     else:
         grip = -1.0
-        hover = grasp_point + np.array([0.0, 0.0, HOVER])
+        hover = grasp_point - HOVER * approach
         opened = finger > OPEN_FINGER - 0.001
-        if float(np.linalg.norm(error[:2])) > 0.01 or not opened:
+        aligned = _angle(site_rotation, tilt @ SITE_ROTATION) < ALIGNED
+        if lateral > 0.01 or not opened or not aligned:
             target = hover
-            if site[2] < grasp_point[2] + HOVER - 0.01:
+            if site[2] < hover[2] - 0.01 and lateral > 0.02:
                 target = np.array([site[0], site[1], hover[2]])  # up first, then across
+            if script.over_z is not None and site[0] < _wall_extent(script.task.obstacle)[0] + 0.04:
+                # still on the robot's side of the wall: over its top first
+                target[2] = max(target[2], script.over_z)
+                if site[2] < script.over_z - 0.03:
+                    target[:2] = site[:2] + 0.2 * (target[:2] - site[:2])
         else:
             target = grasp_point
     action = np.zeros(ACTION_DIM)
-    rotation = _about_x(pitch) @ SITE_ROTATION
-    action[:7] = joint_action(script.task.robot, angles, site, target, rotation)
+    action[:7] = joint_action(jac, site_rotation, site, target, tilt @ SITE_ROTATION)
     action[7] = grip
     return action
