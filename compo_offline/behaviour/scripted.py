@@ -49,6 +49,7 @@ from compo_offline.tasks import ACTION_DIM, Task, observation_layout
 JOINT_DELTA: Final = 0.05  # rad per unit action (the env's JOINT_POSITION output range)
 OPEN_FINGER: Final = 0.0115  # left finger joint, opened (its actuator range ends here)
 EMPTY_FINGER: Final = -0.0115  # left finger joint, closed on nothing
+CLOSED_GAP: Final = -0.0237  # left minus right finger joint, closed on nothing
 TABLE_Z: Final = BIN1_POS[2] + 0.02  # top of both tables
 # the grip site pointing down, fingers closing along world y (the pose at reset)
 SITE_ROTATION: Final = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
@@ -83,6 +84,7 @@ class TaskScript:
     task: Task
     grasp: tuple[float, float, float]
     grasp_tilt: np.ndarray  # rotation of the hand from upright (world frame) to take the object
+    take: float  # the gripper action that holds the object: +1 closes, −1 opens (from inside)
     carry_tilt: np.ndarray  # the same, while carrying
     below: float
     carry_z: float
@@ -150,6 +152,7 @@ def task_script(task: Task) -> TaskScript:
     rest_z = TABLE_Z - shape.bottom  # the object origin's height on a table
     objective = task.objective
     grasp, grasp_tilt = GRASPS[task.object]
+    take = -1.0 if task.object == "Hollowbox" else 1.0
     carry_tilt = grasp_tilt
     below = _reach_below(shape, grasp, np.eye(3))
     # what the carried object must clear: table 2's walls, the can, the GoalWall
@@ -173,10 +176,15 @@ def task_script(task: Task) -> TaskScript:
         below = _reach_below(shape, grasp, carry_tilt @ grasp_tilt.T)
         carry_z = shelf_floor + 0.015 + below
         finish = (SHELF_POS[0], SHELF_POS[1] - 0.1, carry_z)
-    else:
+    elif take > 0:
         release = True
         cx, cy, _ = TRASHCAN_POS
         finish = (cx, cy, carry_z)
+    else:
+        # a cup held from inside does not come off the closed fingers: lower it into the can,
+        # the grip site staying above the can's rim (the env's test for the gripper)
+        cx, cy, cz = TRASHCAN_POS
+        finish = (cx, cy, cz + 0.09)
     detour = None
     if task.obstacle == "GoalWall":
         # dragged low (Push), the arm passes the wall's end only with the hand well beyond it
@@ -188,7 +196,7 @@ def task_script(task: Task) -> TaskScript:
     if task.obstacle in ("ObjectWall", "ObjectDoor"):
         over_z = _wall_extent(task.obstacle)[2] + CLEARANCE + FINGER_REACH
     return TaskScript(
-        task, grasp, grasp_tilt, carry_tilt, below, carry_z, finish, release, detour, over_z
+        task, grasp, grasp_tilt, take, carry_tilt, below, carry_z, finish, release, detour, over_z
     )
 
 
@@ -242,10 +250,14 @@ def _turn(axis: int, angle: float) -> np.ndarray:
 
 
 # Per object: the grip site's place on it (object frame) and the hand's tilt from upright.
+# Plate: no grasp found. Its 12 cm disc is twice the open fingers' 6.1 cm, its rim (1.4 cm)
+# thinner than the closed fingers' 1.5 cm gap, and its stem hides under the disc; the entry
+# below (the rim, pinched with the hand tilted) touches it but cannot lift it.
 GRASPS: Final[dict[str, tuple[tuple[float, float, float], np.ndarray]]] = {
     "Box": ((0.0, 0.0, 0.005), np.eye(3)),
-    # one finger inside the cup, one outside, on the wall facing the robot
-    "Hollowbox": ((0.0, -0.03, 0.035), np.eye(3)),
+    # from inside: the closed fingers go into the cup and open against its walls (the cup is
+    # wider than the open fingers, and a wall too thin for the closed ones to press hard)
+    "Hollowbox": ((0.0, 0.0, 0.03), np.eye(3)),
     # the disc's rim, pinched from the robot's side: the hand tilted towards +y slides one finger
     # under the disc, the other over it (the disc is wider than the open fingers)
     "Plate": ((0.0, -0.035, 0.025), _turn(0, PLATE_TILT)),
@@ -339,38 +351,41 @@ def _act_one(script: TaskScript, row: np.ndarray, fields: dict[str, slice]) -> n
     site = row[fields["robot0_eef_pos"]]
     angles = np.arctan2(row[fields["robot0_joint_pos_sin"]], row[fields["robot0_joint_pos_cos"]])
     jac, site_rotation = site_jacobian(script.task.robot, angles)
-    finger = float(row[fields["robot0_gripper_qpos"]][0])
+    fingers = row[fields["robot0_gripper_qpos"]]
+    finger, gap = float(fingers[0]), float(fingers[0] - fingers[1])
     finger_speed = abs(float(row[fields["robot0_gripper_qvel"]][0]))
     grasp_point = obj + _quat_matrix(row[fields["obj_quat"]]) @ np.array(script.grasp)
     error = grasp_point - site
     approach = script.grasp_tilt @ DOWN
     depth = float(error @ approach)
     lateral = float(np.linalg.norm(error - depth * approach))
-    at_grasp = lateral < 0.01 and abs(depth) < 0.012
-    something_held = EMPTY_FINGER + 0.002 < finger < OPEN_FINGER - 0.004
+    at_grasp = lateral < 0.006 and abs(depth) < 0.012
+    # the fingers stopped on something: short of closed (or, opening from inside, just off it)
+    lowest = CLOSED_GAP + (0.004 if script.take > 0 else 0.0008)
+    something_held = lowest < gap < 2 * OPEN_FINGER - 0.008
     holding = float(np.linalg.norm(error)) < 0.025 and something_held and finger_speed < 0.01
 
-    tilt = script.grasp_tilt
+    take, tilt = script.take, script.grasp_tilt
     if script.done(obj, site):
         tilt = script.carry_tilt
         if script.release:
-            target, grip = site + np.array([0.0, 0.0, 0.05]), -1.0
+            target, grip = site + np.array([0.0, 0.0, 0.05]), -take
         else:
-            target, grip = site, 1.0
+            target, grip = site, take
     elif holding:
         goal = script.carry_target(obj)
-        target, grip = site + (goal - obj), 1.0
+        target, grip = site + (goal - obj), take
         tilt = script.carry_tilt
         if script.release and float(np.linalg.norm(np.array(script.finish) - obj)) < 0.015:
-            grip = -1.0
+            grip = -take
     elif at_grasp:
-        target, grip = grasp_point, 1.0
+        target, grip = grasp_point, take
     else:
-        grip = -1.0
+        grip = -take
         hover = grasp_point - HOVER * approach
-        opened = finger > OPEN_FINGER - 0.001
+        ready = finger > OPEN_FINGER - 0.001 if take > 0 else finger < EMPTY_FINGER + 0.001
         aligned = _angle(site_rotation, tilt @ SITE_ROTATION) < ALIGNED
-        if lateral > 0.01 or not opened or not aligned:
+        if lateral > 0.006 or not ready or not aligned:
             target = hover
             if site[2] < hover[2] - 0.01 and lateral > 0.02:
                 target = np.array([site[0], site[1], hover[2]])  # up first, then across
