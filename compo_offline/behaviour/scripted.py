@@ -58,7 +58,7 @@ POSITION_GAIN: Final = 4.0  # asked-for site motion per metre of position error
 ROTATION_GAIN: Final = 0.5  # asked-for rotation per radian of orientation error
 DAMPING: Final = 0.05  # damped least squares λ
 PLATE_TILT: Final = math.radians(60)  # about x
-DUMBBELL_TILT: Final = math.radians(70)  # about y
+DUMBBELL_TILT: Final = math.radians(58)  # about y: the fingers clear the top disc from 54°
 SHELF_PITCH: Final = math.radians(60)  # the hand towards the shelf, about x
 MAX_STEP: Final = 0.03  # metres of site motion asked for in one step, at most
 FINGER_REACH: Final = 0.02  # how far the fingertips reach below the grip site
@@ -187,11 +187,14 @@ def task_script(task: Task) -> TaskScript:
         finish = (cx, cy, cz + 0.09)
     detour = None
     if task.obstacle == "GoalWall":
-        # dragged low (Push), the arm passes the wall's end only with the hand well beyond it
-        margin = 0.08 if objective == "Push" else CLEARANCE
+        # low (Push, Shelf), the arm passes the wall's end only with the hand well beyond it
+        margin = 0.08 if objective in ("Push", "Shelf") else CLEARANCE
         table_edge = BIN1_POS[0] + BIN1_HALF[0] - 0.015  # inside table 1's rim
         hr = shape.horizontal_radius
         detour = min(_wall_extent("GoalWall")[1] + hr + margin, table_edge - hr)
+        if objective == "Shelf":
+            # into the shelf beside the wall: the tilted hand's wrist trails behind the object
+            finish = (detour, finish[1], finish[2])
     over_z = None
     if task.obstacle in ("ObjectWall", "ObjectDoor"):
         over_z = _wall_extent(task.obstacle)[2] + CLEARANCE + FINGER_REACH
@@ -263,7 +266,7 @@ GRASPS: Final[dict[str, tuple[tuple[float, float, float], np.ndarray]]] = {
     "Plate": ((0.0, -0.035, 0.025), _turn(0, PLATE_TILT)),
     # the bar between the discs, from the robot's side with the hand near horizontal (the discs
     # are wider than the open fingers)
-    "Dumbbell": ((0.0, 0.0, 0.0), _turn(1, -DUMBBELL_TILT)),
+    "Dumbbell": ((0.0, 0.0, -0.008), _turn(1, -DUMBBELL_TILT)),
 }
 
 
@@ -385,7 +388,10 @@ def _act_one(script: TaskScript, row: np.ndarray, fields: dict[str, slice]) -> n
         hover = grasp_point - HOVER * approach
         ready = finger > OPEN_FINGER - 0.001 if take > 0 else finger < EMPTY_FINGER + 0.001
         aligned = _angle(site_rotation, tilt @ SITE_ROTATION) < ALIGNED
-        if lateral > 0.006 or not ready or not aligned:
+        if ready and aligned and lateral < 0.02 and 0.0 < depth < HOVER + 0.01:
+            # on the approach line, or near it: along it, straightening on the way
+            target = grasp_point if lateral < 0.006 else grasp_point - depth * approach
+        else:
             target = hover
             if site[2] < hover[2] - 0.01 and lateral > 0.02:
                 target = np.array([site[0], site[1], hover[2]])  # up first, then across
@@ -394,8 +400,6 @@ def _act_one(script: TaskScript, row: np.ndarray, fields: dict[str, slice]) -> n
                 target[2] = max(target[2], script.over_z)
                 if site[2] < script.over_z - 0.03:
                     target[:2] = site[:2] + 0.2 * (target[:2] - site[:2])
-        else:
-            target = grasp_point
     action = np.zeros(ACTION_DIM)
     action[:7] = joint_action(jac, site_rotation, site, target, tilt @ SITE_ROTATION)
     action[7] = grip

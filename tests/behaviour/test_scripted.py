@@ -10,7 +10,7 @@ import pytest
 
 from compo_offline.behaviour.scripted import ScriptedError, ScriptedExpert, site_jacobian
 from compo_offline.envs.composuite import CompoSuiteEnv
-from compo_offline.tasks import HORIZON, UnknownNameError
+from compo_offline.tasks import HORIZON, UnknownNameError, observation_layout
 
 pytestmark = pytest.mark.sim
 
@@ -52,7 +52,8 @@ def test_kinematic_jacobian_equals_the_envs(build_env: Callable[[str], CompoSuit
     rng = np.random.default_rng(0)
     for _ in range(20):  # a pose away from the initial one
         obs, *_ = env.step(rng.uniform(-1, 1, 8))
-    angles = np.arctan2(obs[70:77], obs[63:70])
+    fields = observation_layout(True).fields
+    angles = np.arctan2(obs[fields["robot0_joint_pos_sin"]], obs[fields["robot0_joint_pos_cos"]])
     jac, rotation = site_jacobian("IIWA", angles)
 
     data = copy.copy(env.data)
