@@ -1,0 +1,406 @@
+"""A scripted expert for the 256 tasks: reactive waypoints, damped-least-squares joint deltas.
+
+The controller is composed from the task's elements: the object gives the grasp point, the
+obstacle a route, the objective the finish. It keeps no state between steps: the phase (reach,
+close, carry, finish) is decided from the observation alone, so an env that the pool resets in
+the same step needs nothing reset here, and a grasp that slips is simply tried again.
+
+What it reads beyond the observation (object pose, grip-site position, finger positions and
+finger velocities, and the arm's joint angles as atan2(sin, cos) of the proprio block):
+- the task of each env, named at construction, for the fixed positions of the obstacle, goal
+  and fixtures (`compo_offline.envs.models`);
+- for the Jacobian, a kinematic copy of each robot: the compiled model of the robot's
+  `<robot>_Box_None_PickPlace` task, built once per robot and process. Its arm joints are set
+  from the observation, then `mj_kinematics`, `mj_comPos` and `mj_jacSite` give the Jacobian
+  of the grip site, which only the arm's kinematics decide. No env's model or data is read.
+
+Actions: the site motion towards the phase's target (a position, and the gripper pointing down
+with its fingers closing along world y) is turned into joint deltas by damped least squares,
+then into actions `dq / 0.05` (the env's rad per unit action), scaled down together so that none
+exceeds 1; the gripper entry is +1 to close and −1 to open.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from functools import cache
+from typing import Any, Final
+
+import numpy as np
+import numpy.typing as npt
+
+from compo_offline.envs.models import (
+    BIN1_HALF,
+    BIN1_POS,
+    BIN2_POS,
+    OBJECTS,
+    OBSTACLE_POSES,
+    OBSTACLES,
+    SHELF_POS,
+    TRASHCAN_POS,
+    ElementShape,
+)
+from compo_offline.errors import UserError
+from compo_offline.tasks import ACTION_DIM, Task, observation_layout
+
+JOINT_DELTA: Final = 0.05  # rad per unit action (the env's JOINT_POSITION output range)
+OPEN_FINGER: Final = 0.0115  # left finger joint, opened (its actuator range ends here)
+EMPTY_FINGER: Final = -0.0115  # left finger joint, closed on nothing
+CLOSED_GAP: Final = -0.0237  # left minus right finger joint, closed on nothing
+TABLE_Z: Final = BIN1_POS[2] + 0.02  # top of both tables
+# the grip site pointing down, fingers closing along world y (the pose at reset)
+SITE_ROTATION: Final = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+DOWN: Final = np.array([0.0, 0.0, -1.0])
+POSITION_GAIN: Final = 4.0  # asked-for site motion per metre of position error
+ROTATION_GAIN: Final = 0.5  # asked-for rotation per radian of orientation error
+DAMPING: Final = 0.05  # damped least squares λ
+PLATE_TILT: Final = math.radians(60)  # about x
+DUMBBELL_TILT: Final = math.radians(58)  # about y: the fingers clear the top disc from 54°
+SHELF_PITCH: Final = math.radians(60)  # the hand towards the shelf, about x
+MAX_STEP: Final = 0.03  # metres of site motion asked for in one step, at most
+FINGER_REACH: Final = 0.02  # how far the fingertips reach below the grip site
+ALIGNED: Final = math.radians(10)  # the hand's tilt error under which it may take the object
+HOVER: Final = 0.06  # height above the grasp point from which the gripper descends
+CLEARANCE: Final = 0.03  # margin over walls, rims and fixtures
+
+
+class ScriptedError(UserError):
+    """Bad settings for the scripted expert (noise, tasks or observations)."""
+
+
+@dataclass(frozen=True)
+class TaskScript:
+    """The waypoints of one task, all in world coordinates.
+
+    `grasp` is the grip site's place relative to the object's origin (object frame), reached
+    along the approach axis of `grasp_tilt` (the fingers' direction); `below`
+    how far the held object reaches below its origin; `carry_z` the object origin's height for
+    moving to the goal; `finish` the object origin's target; `release` whether to open there.
+    """
+
+    task: Task
+    grasp: tuple[float, float, float]
+    grasp_tilt: np.ndarray  # rotation of the hand from upright (world frame) to take the object
+    take: float  # the gripper action that holds the object: +1 closes, −1 opens (from inside)
+    carry_tilt: np.ndarray  # the same, while carrying
+    below: float
+    carry_z: float
+    finish: tuple[float, float, float]
+    release: bool
+    wall_detour_x: float | None  # GoalWall: pass the wall with the object origin at this x
+    over_z: float | None  # ObjectWall, ObjectDoor: the grip site's height for reaching over it
+
+    def done(self, obj: np.ndarray, site: np.ndarray) -> bool:
+        """Whether the object is where the objective wants it (the env then pays reward 1)."""
+        x, y, z = obj
+        objective = self.task.objective
+        if objective == "PickPlace":
+            bx, by, bz = BIN2_POS["PickPlace"]
+            return abs(x - bx) < 0.18 and abs(y - by) < 0.15 and z < bz + 0.1
+        if objective == "Push":
+            return math.hypot(x - self.finish[0], y - self.finish[1]) < 0.02
+        if objective == "Shelf":
+            return SHELF_POS[1] - 0.13 < y and SHELF_POS[2] + 0.15 < z < SHELF_POS[2] + 0.29
+        cx, cy, cz = TRASHCAN_POS
+        return abs(x - cx) < 0.07 and abs(y - cy) < 0.07 and z < cz + 0.1
+
+    def carry_target(self, obj: np.ndarray) -> np.ndarray:
+        """Where the held object's origin goes next: up, along the route, then to the finish."""
+        fx, fy, fz = self.finish
+        x, y, z = obj
+        if self.wall_detour_x is not None:
+            wall_y = OBSTACLE_POSES["GoalWall"][0][1]
+            if y < wall_y + OBJECTS[self.task.object].horizontal_radius + CLEARANCE:
+                # the wall's far end first, then along it
+                if x < self.wall_detour_x - 0.015:
+                    return np.array([self.wall_detour_x, y, self.carry_z])
+                fx, fy = self.wall_detour_x, max(fy, wall_y + 0.1)
+        far = math.hypot(fx - x, fy - y) > 0.02
+        if far:
+            if z < self.carry_z - 0.02 and math.hypot(fx - x, fy - y) > 0.05:
+                return np.array([x, y, self.carry_z])  # lift before moving
+            return np.array([fx, fy, self.carry_z])
+        return np.array([fx, fy, fz])
+
+
+def _wall_extent(obstacle: str) -> tuple[float, float, float]:
+    """(plane, far end, top) of an obstacle: its x (object walls) or y (GoalWall) plane in the
+    world, the world x where the GoalWall ends, and the height of its top."""
+    (px, py, pz), _ = OBSTACLE_POSES[obstacle]
+    geom = OBSTACLES[obstacle].geoms[0]
+    top = pz + geom.pos[2] + geom.size[2]
+    if obstacle == "GoalWall":
+        return py, px + geom.pos[0] + geom.size[0], top
+    return px, math.inf, top
+
+
+def _reach_below(shape: ElementShape, grasp: tuple[float, float, float], turn: np.ndarray) -> float:
+    """How far the object, turned by `turn` about the point `grasp`, reaches below its origin
+    (the lowest corner of its bounding box)."""
+    hr = shape.horizontal_radius
+    corners = np.array(list(itertools.product((-hr, hr), (-hr, hr), (shape.bottom, shape.top))))
+    turned = (np.vstack([np.zeros(3), corners]) - grasp) @ turn.T
+    return float(turned[0, 2] - turned[1:, 2].min())
+
+
+def task_script(task: Task) -> TaskScript:
+    """Compose the script of `task` from its object, obstacle and objective."""
+    shape = OBJECTS[task.object]
+    rest_z = TABLE_Z - shape.bottom  # the object origin's height on a table
+    objective = task.objective
+    grasp, grasp_tilt = GRASPS[task.object]
+    take = -1.0 if task.object == "Hollowbox" else 1.0
+    carry_tilt = grasp_tilt
+    below = _reach_below(shape, grasp, np.eye(3))
+    # what the carried object must clear: table 2's walls, the can, the GoalWall
+    tops = [BIN2_POS["PickPlace"][2] + 0.1]
+    if objective == "Trashcan":
+        tops.append(TRASHCAN_POS[2] + 0.16)
+    carry_z = max(tops) + CLEARANCE + below
+    release = False
+    if objective == "PickPlace":
+        bx, by, _ = BIN2_POS[objective]
+        finish = (bx, by, rest_z + 0.015)
+    elif objective == "Push":
+        bx, by, _ = BIN2_POS[objective]
+        carry_z = rest_z + 0.01
+        finish = (bx, by, carry_z)
+    elif objective == "Shelf":
+        shelf_floor = SHELF_POS[2] + 0.145
+        # an upright hand's wrist would hit the shelf's top block: tilt it towards the shelf
+        if task.object in ("Box", "Hollowbox"):
+            carry_tilt = _turn(0, SHELF_PITCH)
+        below = _reach_below(shape, grasp, carry_tilt @ grasp_tilt.T)
+        carry_z = shelf_floor + 0.015 + below
+        finish = (SHELF_POS[0], SHELF_POS[1] - 0.1, carry_z)
+    elif take > 0:
+        release = True
+        cx, cy, _ = TRASHCAN_POS
+        finish = (cx, cy, carry_z)
+    else:
+        # a cup held from inside does not come off the closed fingers: lower it into the can,
+        # the grip site staying above the can's rim (the env's test for the gripper)
+        cx, cy, cz = TRASHCAN_POS
+        finish = (cx, cy, cz + 0.09)
+    detour = None
+    if task.obstacle == "GoalWall":
+        # low (Push, Shelf), the arm passes the wall's end only with the hand well beyond it
+        margin = 0.08 if objective in ("Push", "Shelf") else CLEARANCE
+        table_edge = BIN1_POS[0] + BIN1_HALF[0] - 0.015  # inside table 1's rim
+        hr = shape.horizontal_radius
+        detour = min(_wall_extent("GoalWall")[1] + hr + margin, table_edge - hr)
+        if objective == "Shelf":
+            # into the shelf beside the wall: the tilted hand's wrist trails behind the object
+            finish = (detour, finish[1], finish[2])
+    over_z = None
+    if task.obstacle in ("ObjectWall", "ObjectDoor"):
+        over_z = _wall_extent(task.obstacle)[2] + CLEARANCE + FINGER_REACH
+    return TaskScript(
+        task, grasp, grasp_tilt, take, carry_tilt, below, carry_z, finish, release, detour, over_z
+    )
+
+
+@cache
+def _kinematics(robot: str) -> tuple[Any, Any, npt.NDArray[np.int64], npt.NDArray[np.int64], int]:
+    """(model, data, arm qpos addresses, arm dof addresses, grip site id) of a copy of `robot`."""
+    import mujoco
+
+    from compo_offline.envs.models import compile_task
+
+    model, parts = compile_task(Task(robot, "Box", "None", "PickPlace"))
+    joints = [model.joint(n) for n in parts["robot"].joints]
+    qpos = np.array([j.qposadr[0] for j in joints])
+    dofs = np.array([j.dofadr[0] for j in joints])
+    site = model.site(parts["gripper"].important_sites["grip_site"]).id
+    return model, mujoco.MjData(model), qpos, dofs, site
+
+
+def site_jacobian(robot: str, joint_angles: npt.ArrayLike) -> tuple[np.ndarray, np.ndarray]:
+    """The grip site's 6×7 Jacobian (translation rows, then rotation) and its rotation matrix."""
+    import mujoco
+
+    model, data, qpos, dofs, site = _kinematics(robot)
+    data.qpos[qpos] = joint_angles
+    mujoco.mj_kinematics(model, data)
+    mujoco.mj_comPos(model, data)
+    jacp, jacr = np.zeros((3, model.nv)), np.zeros((3, model.nv))
+    mujoco.mj_jacSite(model, data, jacp, jacr, site)
+    jac = np.vstack([jacp[:, dofs], jacr[:, dofs]])
+    return jac, data.site_xmat[site].reshape(3, 3).copy()
+
+
+def _quat_matrix(xyzw: np.ndarray) -> np.ndarray:
+    x, y, z, w = xyzw / np.linalg.norm(xyzw)
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def _turn(axis: int, angle: float) -> np.ndarray:
+    """The rotation by `angle` about world axis `axis` (0: x, 1: y, 2: z)."""
+    c, s = math.cos(angle), math.sin(angle)
+    i, j = [k for k in range(3) if k != axis]
+    turn = np.eye(3)
+    turn[i, i], turn[i, j], turn[j, i], turn[j, j] = c, -s, s, c
+    return turn if axis != 1 else turn.T
+
+
+# Per object: the grip site's place on it (object frame) and the hand's tilt from upright.
+# Plate: no grasp found. Its 12 cm disc is twice the open fingers' 6.1 cm, its rim (1.4 cm)
+# thinner than the closed fingers' 1.5 cm gap, and its stem hides under the disc; the entry
+# below (the rim, pinched with the hand tilted) touches it but cannot lift it.
+GRASPS: Final[dict[str, tuple[tuple[float, float, float], np.ndarray]]] = {
+    "Box": ((0.0, 0.0, 0.005), np.eye(3)),
+    # from inside: the closed fingers go into the cup and open against its walls (the cup is
+    # wider than the open fingers, and a wall too thin for the closed ones to press hard)
+    "Hollowbox": ((0.0, 0.0, 0.03), np.eye(3)),
+    # the disc's rim, pinched from the robot's side: the hand tilted towards +y slides one finger
+    # under the disc, the other over it (the disc is wider than the open fingers)
+    "Plate": ((0.0, -0.035, 0.025), _turn(0, PLATE_TILT)),
+    # the bar between the discs, from the robot's side with the hand near horizontal (the discs
+    # are wider than the open fingers)
+    "Dumbbell": ((0.0, 0.0, -0.008), _turn(1, -DUMBBELL_TILT)),
+}
+
+
+def _angle(a: np.ndarray, b: np.ndarray) -> float:
+    """The angle of the rotation between two rotation matrices."""
+    return math.acos(min(1.0, max(-1.0, (float(np.trace(a.T @ b)) - 1.0) / 2.0)))
+
+
+def joint_action(
+    jac: np.ndarray,
+    rotation: np.ndarray,
+    site: np.ndarray,
+    target: np.ndarray,
+    target_rotation: np.ndarray,
+) -> np.ndarray:
+    """The 7 arm actions that move the grip site (Jacobian `jac`, rotation matrix `rotation`)
+    towards a position and a rotation."""
+    step = POSITION_GAIN * (target - site)
+    # height and travel are capped apart, so that a long travel does not drown a height error
+    # (a held object's weight makes the arm sag)
+    norm = float(np.linalg.norm(step[:2]))
+    if norm > MAX_STEP:
+        step[:2] *= MAX_STEP / norm
+    step[2] = min(max(step[2], -MAX_STEP), MAX_STEP)
+    # orientation error: ½ Σ rᵢ × r*ᵢ over the columns
+    turn = 0.5 * np.cross(rotation.T, target_rotation.T).sum(axis=0)
+    twist = np.concatenate([step, ROTATION_GAIN * turn])
+    dq = jac.T @ np.linalg.solve(jac @ jac.T + DAMPING**2 * np.eye(6), twist)
+    action = dq / JOINT_DELTA
+    peak = float(np.abs(action).max())
+    return action / peak if peak > 1.0 else action
+
+
+class ScriptedExpert:
+    """A batched scripted policy over a fixed list of tasks: `act(obs)` as a trained policy's.
+
+    Args:
+        tasks: the task of each env, in batch order (names, 4-sequences or Tasks).
+        noise: standard deviation of Gaussian noise added to every action entry (then clipped
+            to [-1, 1]); 0 gives the deterministic expert.
+        seed: seed of the noise generator (`np.random.default_rng`).
+    """
+
+    def __init__(
+        self,
+        tasks: Sequence[str | Sequence[str | None] | Task],
+        *,
+        noise: float = 0.0,
+        seed: int | None = None,
+    ) -> None:
+        if not (isinstance(noise, (int, float)) and math.isfinite(noise) and noise >= 0):
+            raise ScriptedError(f"noise must be a finite number >= 0, got {noise!r}")
+        self.tasks = [Task.parse(t) for t in tasks]
+        if not self.tasks:
+            raise ScriptedError("ScriptedExpert needs at least one task")
+        self.noise = float(noise)
+        self._rng = np.random.default_rng(seed)
+        self._scripts = [task_script(t) for t in self.tasks]
+
+    def act(self, obs: npt.ArrayLike) -> npt.NDArray[np.float32]:
+        """Actions (N, 8) in [-1, 1] for observations (N, 93) or (N, 77) of the tasks in order."""
+        batch = np.asarray(obs, dtype=np.float64)
+        dims = {observation_layout(True).dim: True, observation_layout(False).dim: False}
+        if batch.ndim != 2 or batch.shape[0] != len(self.tasks) or batch.shape[1] not in dims:
+            raise ScriptedError(
+                f"observations have shape {batch.shape}; expected ({len(self.tasks)}, 93) "
+                "or (n, 77), one row per task"
+            )
+        layout = observation_layout(dims[batch.shape[1]])
+        actions = np.stack(
+            [
+                _act_one(script, row, layout.fields)
+                for script, row in zip(self._scripts, batch, strict=True)
+            ]
+        )
+        if self.noise > 0:
+            actions = actions + self._rng.normal(0.0, self.noise, actions.shape)
+        return np.clip(actions, -1.0, 1.0).astype(np.float32)
+
+    __call__ = act
+
+
+def _act_one(script: TaskScript, row: np.ndarray, fields: dict[str, slice]) -> np.ndarray:
+    obj = row[fields["obj_pos"]]
+    site = row[fields["robot0_eef_pos"]]
+    angles = np.arctan2(row[fields["robot0_joint_pos_sin"]], row[fields["robot0_joint_pos_cos"]])
+    jac, site_rotation = site_jacobian(script.task.robot, angles)
+    fingers = row[fields["robot0_gripper_qpos"]]
+    finger, gap = float(fingers[0]), float(fingers[0] - fingers[1])
+    finger_speed = abs(float(row[fields["robot0_gripper_qvel"]][0]))
+    grasp_point = obj + _quat_matrix(row[fields["obj_quat"]]) @ np.array(script.grasp)
+    error = grasp_point - site
+    approach = script.grasp_tilt @ DOWN
+    depth = float(error @ approach)
+    lateral = float(np.linalg.norm(error - depth * approach))
+    at_grasp = lateral < 0.006 and abs(depth) < 0.012
+    # the fingers stopped on something: short of closed (or, opening from inside, just off it)
+    lowest = CLOSED_GAP + (0.004 if script.take > 0 else 0.0008)
+    something_held = lowest < gap < 2 * OPEN_FINGER - 0.008
+    holding = float(np.linalg.norm(error)) < 0.025 and something_held and finger_speed < 0.01
+
+    take, tilt = script.take, script.grasp_tilt
+    if script.done(obj, site):
+        tilt = script.carry_tilt
+        if script.release:
+            target, grip = site + np.array([0.0, 0.0, 0.05]), -take
+        else:
+            target, grip = site, take
+    elif holding:
+        goal = script.carry_target(obj)
+        target, grip = site + (goal - obj), take
+        tilt = script.carry_tilt
+        if script.release and float(np.linalg.norm(np.array(script.finish) - obj)) < 0.015:
+            grip = -take
+    elif at_grasp:
+        target, grip = grasp_point, take
+    else:
+        grip = -take
+        hover = grasp_point - HOVER * approach
+        ready = finger > OPEN_FINGER - 0.001 if take > 0 else finger < EMPTY_FINGER + 0.001
+        aligned = _angle(site_rotation, tilt @ SITE_ROTATION) < ALIGNED
+        if ready and aligned and lateral < 0.02 and 0.0 < depth < HOVER + 0.01:
+            # on the approach line, or near it: along it, straightening on the way
+            target = grasp_point if lateral < 0.006 else grasp_point - depth * approach
+        else:
+            target = hover
+            if site[2] < hover[2] - 0.01 and lateral > 0.02:
+                target = np.array([site[0], site[1], hover[2]])  # up first, then across
+            if script.over_z is not None and site[0] < _wall_extent(script.task.obstacle)[0] + 0.04:
+                # still on the robot's side of the wall: over its top first
+                target[2] = max(target[2], script.over_z)
+                if site[2] < script.over_z - 0.03:
+                    target[:2] = site[:2] + 0.2 * (target[:2] - site[:2])
+    action = np.zeros(ACTION_DIM)
+    action[:7] = joint_action(jac, site_rotation, site, target, tilt @ SITE_ROTATION)
+    action[7] = grip
+    return action
