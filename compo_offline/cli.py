@@ -156,7 +156,7 @@ def collect(
     seed: SeedOpt = None,
     multirun: Multirun = False,
 ) -> None:
-    """Collect expert, medium, medium-replay (multi-task PPO) or warmstart (per-task SAC) data."""
+    """Collect expert, medium, medium-replay (multi-task PPO), warmstart (SAC) or scripted data."""
     from compo_offline.collect import run_collect
     from compo_offline.config import compose
 
@@ -218,7 +218,10 @@ def evaluate(
     algo: AlgoOpt = None,
     multirun: Multirun = False,
 ) -> None:
-    """Evaluate a trained agent online on its train and zero-shot tasks (writes RUN_DIR/eval/)."""
+    """Evaluate a trained agent online on its train and zero-shot tasks (writes RUN_DIR/eval/).
+
+    `policy=scripted tasks=[...]` evaluates the scripted expert instead.
+    """
     overrides = [a for a in args or [] if "=" in a or a.startswith("~")]
     folders = [a for a in args or [] if a not in overrides]
     if len(folders) > 1:

@@ -19,6 +19,7 @@ duplicated. The PPO run itself resumes from its checkpoint and is reused by the 
 
 from __future__ import annotations
 
+import contextlib
 import shutil
 import sys
 from collections.abc import Callable
@@ -33,7 +34,16 @@ from compo_offline.splits import load_task_list
 from compo_offline.tasks import ACTION_DIM, OBS_DIM, Task, all_tasks, parse_tasks
 
 BYTES_PER_ROW: Final = 400  # ~0.4 GB per 1M rows while writing (raw parts + the assembled file)
-COLLECTORS: Final = {"warmstart": "sac", "expert": "ppo", "medium": "ppo", "medium-replay": "ppo"}
+COLLECTORS: Final = {
+    "warmstart": "sac",
+    "expert": "ppo",
+    "medium": "ppo",
+    "medium-replay": "ppo",
+    "scripted": "scripted",
+}
+PER_TASK: Final = ("warmstart", "scripted")  # datasets whose tasks are collected independently
+SCRIPTED_POOL: Final = 16  # tasks stepped together (and writers open at once) by the expert
+ACTIONS: Final = "the expert's, plus N(0, noise²) per entry, clipped to [-1, 1] as executed"
 
 
 class CollectionError(UserError):
@@ -244,6 +254,64 @@ def collect_replay_task(
         return writer.finish()
 
 
+def collect_scripted_tasks(
+    cfg: Any, jobs: list[tuple[Task, int]], progress: bool = True
+) -> list[Path]:
+    """The scripted expert on several tasks at once through one `VectorEnv` (`workers=`).
+
+    Task i's envs are seeded with its own seed, and so is its expert's action noise, so a task's
+    rows do not depend on which tasks are collected beside it.
+    """
+    from tqdm import tqdm
+
+    from compo_offline.behaviour.scripted import ScriptedExpert
+    from compo_offline.data import DatasetWriter
+    from compo_offline.envs import VectorEnv
+
+    budget, noise = int(cfg.transitions_per_task), float(cfg.behaviour.noise)
+    quiet = tqdm(disable=True)
+    paths: list[Path] = []
+    for lo in range(0, len(jobs), SCRIPTED_POOL):
+        chunk = jobs[lo : lo + SCRIPTED_POOL]
+        tasks = [task for task, _ in chunk]
+        experts = [ScriptedExpert([task], noise=noise, seed=seed) for task, seed in chunk]
+        bar = tqdm(total=budget * len(chunk), desc=f"scripted {len(chunk)} tasks", unit="step",
+                   disable=not progress, dynamic_ncols=True)  # fmt: skip
+        workers = max(1, min(int(cfg.workers), len(chunk)))
+        with contextlib.ExitStack() as stack:
+            writers = [
+                stack.enter_context(DatasetWriter(
+                    cfg.data.root, cfg.dataset.name, task, fresh=True,
+                    config=_config_dict(cfg.behaviour),
+                    policy={"kind": "scripted", "noise": noise, "seed": seed, "actions": ACTIONS},
+                ))
+                for task, seed in chunk
+            ]  # fmt: skip
+            recorders = [_Recorder(writer, quiet) for writer in writers]
+            pool = stack.enter_context(
+                VectorEnv(tasks, num_workers=workers, env_kwargs={"horizon": cfg.env.horizon})
+            )
+            obs, _ = pool.reset(seed=[seed for _, seed in chunk])
+            for _ in range(budget):
+                actions = np.concatenate([e.act(obs[i : i + 1]) for i, e in enumerate(experts)])
+                next_obs, rewards, terminated, truncated, infos = pool.step(actions)
+                for i, recorder in enumerate(recorders):
+                    info = infos[i].get("final_info", infos[i])
+                    recorder.record(obs[i], actions[i], float(rewards[i]), bool(terminated[i]),
+                                    bool(truncated[i]), info)  # fmt: skip
+                obs = next_obs
+                bar.update(len(chunk))
+                episodes = sum(r.episodes for r in recorders)
+                if episodes and (terminated.any() or truncated.any()):
+                    successes = sum(r.successes for r in recorders)
+                    bar.set_postfix(episodes=episodes, success=f"{successes / episodes:.0%}")
+            for recorder, writer in zip(recorders, writers, strict=True):
+                recorder.finish()
+                paths.append(writer.finish())
+        bar.close()
+    return paths
+
+
 def _warn(message: str) -> None:
     print(f"warning: {message}", file=sys.stderr, flush=True)
 
@@ -346,7 +414,7 @@ def run_collect(cfg: Any, *, progress: bool = True) -> list[Path]:
             "behaviour.checkpoint is not supported for warmstart: SAC data is its own training"
         )
     tasks = shard_tasks(resolve_tasks(cfg.tasks), int(cfg.shard), int(cfg.shards))
-    if cfg.shards > 1 and dataset != "warmstart" and cfg.behaviour.checkpoint is None:
+    if cfg.shards > 1 and dataset not in PER_TASK and cfg.behaviour.checkpoint is None:
         raise CollectionError(
             f"shards={cfg.shards} for dataset={dataset} needs behaviour.checkpoint=<PPO run>: "
             "the multi-task PPO run trains as one job; shard the collection from it"
@@ -361,6 +429,9 @@ def run_collect(cfg: Any, *, progress: bool = True) -> list[Path]:
     index = {t: i for i, t in enumerate(all_tasks())}
     # a task's seed depends on the task, not on which other tasks are collected with it
     seeded = [(task, seed + 10_000 * index[task]) for task in todo]
+    if dataset == "scripted":
+        collect_scripted_tasks(cfg, seeded, progress)
+        return [files[t] for t in tasks]
     if dataset == "warmstart":
         jobs = [(collect_warmstart_task, (cfg, task, s)) for task, s in seeded]
     else:

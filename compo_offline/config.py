@@ -141,6 +141,12 @@ class SACConfig:
 
 
 @dataclass
+class ScriptedConfig:
+    kind: str = "scripted"
+    noise: float = 0.0  # std of the Gaussian noise added to each action entry (then clipped)
+
+
+@dataclass
 class EnvConfig:
     horizon: int = HORIZON
     controller: str = "joint"
@@ -215,8 +221,15 @@ class EvalOptions:
 
 
 @dataclass
+class PolicyChoice:
+    name: str = "scripted"
+
+
+@dataclass
 class EvalConfig(SharedConfig):
     run: str | None = None  # run directory (None: the one the overrides name, as in compo train)
+    policy: PolicyChoice | None = None  # None: the run's trained policy; scripted: the expert
+    tasks: Any = None  # with policy=scripted: all, a list of task names or a split file
     episodes: int = 1  # short for eval.episodes
     video: bool = False  # short for eval.video
     eval: EvalOptions = field(default_factory=EvalOptions)
@@ -258,7 +271,7 @@ SCHEMAS: Final[dict[str, type[SharedConfig]]] = {
 OPTION_SCHEMAS: Final[dict[str, tuple[str, dict[str, type]]]] = {
     "algo": ("kind", {"bc": BCConfig, "iql": IQLConfig}),
     "network": ("name", {"mlp": MLPNetworkConfig, "compositional": CompositionalNetworkConfig}),
-    "behaviour": ("kind", {"ppo": PPOConfig, "sac": SACConfig}),
+    "behaviour": ("kind", {"ppo": PPOConfig, "sac": SACConfig, "scripted": ScriptedConfig}),
 }
 
 _DEVICE = re.compile(r"^(auto|cpu|cuda(:\d+)?|mps)$")

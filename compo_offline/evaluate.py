@@ -17,6 +17,10 @@ tasks of a compositional split are group `expert`) and its zero-shot tasks (grou
         summary.json   per group: mean over tasks of the per-task mean return and success
         videos/<Task>.gif   with eval.video=true: episode 0, every eval.video_every-th step
 
+`policy=scripted tasks=[...]` evaluates the scripted expert instead (deterministic unless
+`behaviour.noise` > 0), writing the same files under `<paths.runs>/scripted/<task-set label>/`;
+a split file as `tasks=` keeps its groups, a list of tasks is group `tasks`.
+
 A restart keeps the complete rows of episodes.csv and rolls out only the missing episodes;
 raising `eval.episodes` adds episodes to an evaluation.
 """
@@ -41,7 +45,7 @@ from compo_offline.envs.vector import make_env, single_torch_thread
 from compo_offline.errors import UserError
 from compo_offline.io import atomic_write_text, sha256_file
 from compo_offline.splits import Split, load_task_list
-from compo_offline.tasks import Task, observation_layout
+from compo_offline.tasks import Task, observation_layout, task_set_label
 
 EVAL_DIR: Final = "eval"
 EPISODES: Final = "episodes.csv"
@@ -153,7 +157,7 @@ class Episode:
 
 
 def rollout_episodes(
-    act: Act,
+    policy_for: Callable[[list[Task]], Act],
     tasks: Iterable[str | Task],
     *,
     episodes: int,
@@ -168,10 +172,12 @@ def rollout_episodes(
 ) -> Iterator[list[Episode]]:
     """Evaluate `episodes` episodes of every task; yield the new episodes of each round.
 
-    The tasks go into pools of `tasks_per_pool` (None: all at once) of `workers` processes; a
-    round rolls episode k out on every env of a pool with env seed `seed + k`, and yields the
-    episodes not in `skip` ((task name, k) pairs). Rounds whose episodes are all skipped are not
-    run, so a pool's batch is the same whatever was skipped, and so are its actions.
+    `policy_for(pool_tasks)` gives the batched policy of a pool's tasks (a trained policy
+    ignores them; the scripted expert needs them). The tasks go into pools of `tasks_per_pool`
+    (None: all at once) of `workers` processes; a round rolls episode k out on every env of a
+    pool with env seed `seed + k`, and yields the episodes not in `skip` ((task name, k) pairs).
+    Rounds whose episodes are all skipped are not run, so a pool's batch is the same whatever
+    was skipped, and so are its actions.
     """
     parsed = [Task.parse(t) for t in tasks]
     skipped = set(skip)
@@ -186,6 +192,7 @@ def rollout_episodes(
         rounds = [k for k in range(episodes) if any((t.name, k) not in skipped for t in chunk)]
         if not rounds:
             continue
+        act = policy_for(chunk)
         with VectorEnv(chunk, num_workers=workers, env_fn=env_fn, env_kwargs=kwargs) as pool:
             for k in rounds:
                 window = rollout_window(
@@ -335,11 +342,14 @@ def task_groups(split: Split) -> list[tuple[Task, str]]:
 
 
 def run_eval(cfg: Any, *, progress: bool = True) -> EvalResult:
-    """Evaluate the run's policy on its tasks; see the module docstring for the files written."""
-    from tqdm import tqdm
-
-    opts = cfg.eval
-    _check_options(opts)
+    """Evaluate the run's policy (or the scripted expert) on its tasks; files as said above."""
+    _check_options(cfg.eval)
+    if cfg.policy is not None:
+        return _run_scripted_eval(cfg, progress)
+    if cfg.tasks is not None:
+        raise EvalError(
+            "tasks= applies to policy=scripted; a trained run is evaluated on its split's tasks"
+        )
     directory = eval_run_dir(cfg)
     if not directory.is_dir() or not any(directory.iterdir()):
         state = "is empty" if directory.is_dir() else "does not exist"
@@ -351,14 +361,62 @@ def run_eval(cfg: Any, *, progress: bool = True) -> EvalResult:
         raise EvalError(f"no split.json in {directory}: not a run directory of compo train")
     groups = task_groups(load_task_list(directory / "split.json"))
     policy = _load_policy(directory, cfg)
+    settings = {"policy_sha256": sha256_file(directory / "policy.pt")}
+    return _evaluate(cfg, lambda _: policy.act, groups, directory, settings, progress)
 
+
+def scripted_eval_dir(cfg: Any, tasks: Sequence[Task]) -> Path:
+    """`<paths.runs>/scripted/<task-set label>[-noise_<σ>]`: where policy=scripted writes eval/."""
+    noise = float(cfg.behaviour.noise)
+    suffix = f"-noise_{noise:g}" if noise > 0 else ""
+    return Path(cfg.paths.runs) / "scripted" / f"{task_set_label(tasks)}{suffix}"
+
+
+def _run_scripted_eval(cfg: Any, progress: bool) -> EvalResult:
+    """policy=scripted: the scripted expert on `tasks=` (a split file keeps its groups)."""
+    from compo_offline.behaviour.scripted import ScriptedExpert
+    from compo_offline.collect import resolve_tasks
+
+    if cfg.run is not None:
+        raise EvalError("policy=scripted evaluates the scripted expert, not a run: drop run=")
+    if cfg.tasks is None:
+        raise EvalError("policy=scripted needs tasks=: all, [A,B,...] or a split file")
+    spec = cfg.tasks
+    if isinstance(spec, str) and spec != "all" and Path(spec).is_file():
+        groups = task_groups(load_task_list(spec))
+    else:
+        groups = [(t, "tasks") for t in resolve_tasks(spec)]
+    tasks = [t for t, _ in groups]
+    noise, seed = float(cfg.behaviour.noise), int(cfg.eval.seed)
+    ScriptedExpert(tasks[:1], noise=noise)  # bad settings fail before any file is written
+    settings = {"policy": "scripted", "noise": noise}
+    directory = scripted_eval_dir(cfg, tasks)
+
+    def policy_for(pool_tasks: list[Task]) -> Act:
+        return ScriptedExpert(pool_tasks, noise=noise, seed=seed).act
+
+    return _evaluate(cfg, policy_for, groups, directory, settings, progress)
+
+
+def _evaluate(
+    cfg: Any,
+    policy_for: Callable[[list[Task]], Act],
+    groups: list[tuple[Task, str]],
+    directory: Path,
+    policy_settings: dict[str, Any],
+    progress: bool,
+) -> EvalResult:
+    """Roll out the episodes `directory/eval/` still lacks, then write its summary."""
+    from tqdm import tqdm
+
+    opts = cfg.eval
     out = directory / EVAL_DIR
     settings = {
         "seed": opts.seed,
         "reset_on_terminate": opts.reset_on_terminate,
         "horizon": cfg.env.horizon,
         "task_id_obs": cfg.env.task_id_obs,
-        "policy_sha256": sha256_file(directory / "policy.pt"),
+        **policy_settings,
         "mujoco": metadata.version("mujoco"),  # contacts, hence returns, depend on it
     }
     rows = _prepare_eval_dir(out, settings)
@@ -377,7 +435,7 @@ def run_eval(cfg: Any, *, progress: bool = True) -> EvalResult:
         if f.tell() == 0:
             writer.writerow(COLUMNS)
         for batch in rollout_episodes(
-            policy.act,
+            policy_for,
             [t for t, _ in groups],
             episodes=opts.episodes,
             seed=opts.seed,

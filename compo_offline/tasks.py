@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import builtins
 import difflib
+import hashlib
 import itertools
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
@@ -148,6 +149,15 @@ def tasks_with(element: str) -> list[Task]:
     """The 64 tasks that contain `element`, in product order."""
     check_element(element)
     return [t for t in all_tasks() if element in t]
+
+
+def task_set_label(tasks: Iterable[Task]) -> str:
+    """`all` for the 256 tasks, else `<n>tasks-<hash of the sorted names>` (run folder names)."""
+    names = sorted({t.name for t in tasks})
+    if len(names) == NUM_TASKS:
+        return "all"
+    digest = hashlib.sha256(",".join(names).encode()).hexdigest()[:8]
+    return f"{len(names)}tasks-{digest}"
 
 
 def parse_tasks(values: Iterable[str | Sequence[str | None] | Task]) -> list[Task]:

@@ -1,11 +1,14 @@
-# compo eval: roll a trained policy out on its run's train and zero-shot tasks.
+# compo eval: roll a trained policy out on its run's train and zero-shot tasks, or the scripted
+# expert on any tasks (policy=scripted tasks=[...]).
 defaults:
   - shared
+  - policy: null
   - _self_
   - experiment: null
   - debug: null
 
 run: null                  # run directory; null: the one the other overrides name (as compo train)
+tasks: null                # policy=scripted: all | [IIWA_Box_None_Push, ...] | a split file
 episodes: 1                # episodes per task (the paper: 1; the paper's code: 10)
 video: false               # a GIF of episode 0 per task in <run>/eval/videos/ (needs MUJOCO_GL)
 eval:

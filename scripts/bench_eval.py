@@ -54,8 +54,8 @@ def pooled(
 ) -> tuple[float, float]:
     """Ours: (end-to-end s through rollout_episodes, rollout-only s on a built pool)."""
     start = time.perf_counter()
-    for _ in rollout_episodes(policy.act, tasks, episodes=episodes, seed=0, horizon=horizon,
-                              workers=workers):  # fmt: skip
+    for _ in rollout_episodes(lambda _: policy.act, tasks, episodes=episodes, seed=0,
+                              horizon=horizon, workers=workers):  # fmt: skip
         pass
     end_to_end = time.perf_counter() - start
     with VectorEnv(tasks, num_workers=workers, env_kwargs={"horizon": horizon}) as pool:

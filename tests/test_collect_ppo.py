@@ -15,13 +15,12 @@ from compo_offline.behaviour.ppo_run import (
     PPORun,
     ppo_run_dir,
     replay_file,
-    task_set_label,
 )
 from compo_offline.collect import resolve_tasks, run_collect
 from compo_offline.config import compose
 from compo_offline.data import verify_path
 from compo_offline.data.subsample import subsample_episodes
-from compo_offline.tasks import Task, all_tasks
+from compo_offline.tasks import Task, all_tasks, task_set_label
 
 PUSH = "Jaco_Box_None_Push"  # terminates when the object is lifted
 PICK = "IIWA_Box_None_PickPlace"  # never terminates: every episode is 50 steps

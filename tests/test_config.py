@@ -126,7 +126,7 @@ def test_datasets_map_to_store_folders() -> None:
     ("overrides", "message"),
     [
         (["algo=sac"], "unknown algo 'sac'; valid: bc, cp_bc, cp_iql, iql"),
-        (["dataset=replay"], "unknown dataset 'replay'; valid: expert, medium, medium-replay, random, warmstart"),
+        (["dataset=replay"], "unknown dataset 'replay'; valid: expert, medium, medium-replay, random, scripted, warmstart"),
         (["seeed=1"], "unknown config key 'seeed'; valid: "),
         (["+seeed=1"], "unknown config key 'seeed'; valid: "),
         (["algo.lr=1"], "unknown config key 'algo.lr' in algo; valid: kind, learning_rate"),

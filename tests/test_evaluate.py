@@ -62,7 +62,7 @@ def reference(env, episode: int, seed: int, reset_on_terminate: bool) -> tuple:
 
 def test_batched_rollouts_equal_a_serial_reference() -> None:
     skip = {(TASKS[1].name, 0)}
-    rounds = list(rollout_episodes(scripted, TASKS[:2], episodes=2, seed=5, horizon=HORIZON,
+    rounds = list(rollout_episodes(lambda _: scripted, TASKS[:2], episodes=2, seed=5, horizon=HORIZON,
                                    skip=skip))  # fmt: skip
     assert [[(e.task, e.episode, e.env_seed) for e in r] for r in rounds] == [
         [(TASKS[0], 0, 5)],

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import copy
 import csv
-import hashlib
 import json
 import math
 import pickle
@@ -46,7 +45,7 @@ from compo_offline.data import DatasetWriter
 from compo_offline.data.layout import task_dir
 from compo_offline.errors import UserError
 from compo_offline.io import atomic_write_text
-from compo_offline.tasks import ACTION_DIM, OBS_DIM, Task, all_tasks
+from compo_offline.tasks import ACTION_DIM, OBS_DIM, Task, task_set_label
 
 CONFIG: Final = "config.yaml"
 CHECKPOINT: Final = "checkpoint.pt"
@@ -65,14 +64,6 @@ METRIC_KEYS: Final = (
 
 class BehaviourRunError(UserError):
     """A PPO run that cannot be used: changed config, missing tasks, not a run directory."""
-
-
-def task_set_label(tasks: list[Task]) -> str:
-    """`all` for the 256 tasks, else `<n>tasks-<hash of the sorted names>`."""
-    if set(tasks) == set(all_tasks()):
-        return "all"
-    names = ",".join(sorted(t.name for t in tasks))
-    return f"{len(tasks)}tasks-{hashlib.sha256(names.encode()).hexdigest()[:8]}"
 
 
 def ppo_run_dir(cfg: Any, tasks: list[Task]) -> Path:

@@ -19,7 +19,10 @@ from typing import Final
 from compo_offline.data.format import DATA_FILE, DatasetError
 from compo_offline.tasks import ROBOTS, Task, UnknownNameError
 
-DATASETS: Final = ("expert", "medium", "warmstart", "random", "medium-replay-subsampled")
+# The published datasets, then this project's own (the scripted expert's episodes).
+DATASETS: Final = (
+    "expert", "medium", "warmstart", "random", "medium-replay-subsampled", "scripted",
+)  # fmt: skip
 DATASET_ALIASES: Final = {
     "medium-replay": "medium-replay-subsampled",
     "med-replay-subs": "medium-replay-subsampled",

@@ -1,0 +1,6 @@
+# Episodes of the scripted expert (behaviour.noise for diverse data): a dataset of this project.
+defaults:
+  - override /behaviour@_global_.behaviour: scripted
+
+name: scripted
+folder: scripted
