@@ -239,12 +239,16 @@ class EvalConfig(SharedConfig):
 @dataclass
 class DemoOptions:
     out: str = "runs/demo"  # everything the demo writes goes below this folder
+    dataset: str = "scripted"  # scripted (noisy expert episodes) | warmstart (per-task SAC)
+    noise: float = 0.1  # the scripted expert's action noise
     tasks: list[str] = field(
-        default_factory=lambda: ["Panda_Box_None_Push", "Jaco_Plate_GoalWall_Shelf"]
+        default_factory=lambda: ["Panda_Box_None_Push", "IIWA_Box_None_PickPlace"]
     )
-    test_tasks: list[str] = field(default_factory=lambda: ["Panda_Plate_GoalWall_Push"])
-    transitions_per_task: int = 2000
-    train_steps: int = 200
+    test_tasks: list[str] = field(default_factory=lambda: ["Panda_Box_None_PickPlace"])
+    transitions_per_task: int = 20_000
+    train_steps: int = 6000
+    episodes: int = 4  # evaluation episodes per task
+    workers: int = 2  # env processes of the collection
     algos: list[str] = field(default_factory=lambda: ["bc", "iql", "cp_bc"])
 
 

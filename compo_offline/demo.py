@@ -1,9 +1,10 @@
 """`compo demo`: the whole pipeline, small, in a few minutes on 2 cores.
 
-Split lists → a warmstart collection (per-task SAC) on the demo's training tasks → BC, IQL and
-CP-BC trained for a few hundred updates → each evaluated online on its training and zero-shot
-tasks → the report table. Everything goes below `demo.out`; running it again reuses what is
-already there (finished collections, runs and evaluations are skipped by each stage itself).
+Split lists → noisy scripted-expert episodes (or `demo.dataset=warmstart`: per-task SAC) on the
+demo's training tasks → BC, IQL and CP-BC trained → each evaluated online on its training and
+zero-shot tasks → the report table. With the scripted data the agents learn: the table shows
+train success. Everything goes below `demo.out`; running it again reuses what is already there
+(finished collections, runs and evaluations are skipped by each stage itself).
 """
 
 from __future__ import annotations
@@ -14,10 +15,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from compo_offline.errors import UserError
 from compo_offline.io import atomic_write_text
 from compo_offline.splits import FAMILIES, Split, check_split_file, write_splits
 
 SPLIT_FILE = "demo_split.json"
+DATASETS = ("scripted", "warmstart")  # what the demo can collect by itself
 
 
 @dataclass(frozen=True)
@@ -53,24 +56,28 @@ def _demo_collect(cfg: Any, out: Path) -> str:
     from compo_offline.config import compose
 
     overrides = [
-        "dataset=warmstart",
+        f"dataset={cfg.demo.dataset}",
         f"data.root={out / 'data'}",
         f"tasks=[{','.join(cfg.demo.tasks)}]",
         f"transitions_per_task={cfg.demo.transitions_per_task}",
         f"seed={cfg.seed}",
         f"env.horizon={cfg.env.horizon}",
+        f"workers={cfg.demo.workers}",
     ]
+    if cfg.demo.dataset == "scripted":
+        overrides.append(f"behaviour.noise={cfg.demo.noise}")
     files = run_collect(compose("collect", overrides))
+    source = {"scripted": f"scripted expert, noise {cfg.demo.noise}", "warmstart": "per-task SAC"}
     return (
-        f"warmstart data ({cfg.demo.transitions_per_task} rows each, per-task SAC): "
-        + ", ".join(str(f) for f in files)
+        f"{cfg.demo.dataset} data ({cfg.demo.transitions_per_task} rows each, "
+        f"{source[cfg.demo.dataset]}): " + ", ".join(str(f) for f in files)
     )
 
 
 def _train_overrides(cfg: Any, out: Path, algo: str) -> list[str]:
     return [
         f"algo={algo}",
-        "dataset=warmstart",
+        f"dataset={cfg.demo.dataset}",
         f"data.root={out / 'data'}",
         f"paths.runs={out / 'runs'}",
         f"split={out / SPLIT_FILE}",
@@ -100,11 +107,13 @@ def _demo_eval(cfg: Any, out: Path) -> str:
 
     lines = []
     for algo in cfg.demo.algos:
-        result = run_eval(compose("eval", _train_overrides(cfg, out, algo)))
+        overrides = [*_train_overrides(cfg, out, algo), f"episodes={cfg.demo.episodes}"]
+        result = run_eval(compose("eval", overrides))
         groups = result.summary["groups"]
         scores = ", ".join(f"{g} success {v['success']:.2f}" for g, v in groups.items())
         lines.append(f"{algo}: {scores} → {result.episodes_csv}")
-    return f"one {cfg.env.horizon}-step window per task: " + "; ".join(lines)
+    windows = f"{cfg.demo.episodes} {cfg.env.horizon}-step window(s) per task"
+    return f"{windows}: " + "; ".join(lines)
 
 
 def _demo_report(cfg: Any, out: Path) -> str:
@@ -127,6 +136,8 @@ STAGES: dict[str, Callable[[Any, Path], str]] = {
 
 def run_demo(cfg: Any, echo: Callable[[str], None] = print) -> list[StageResult]:
     """Run every stage on tiny sizes below `cfg.demo.out`, echoing a line as each one ends."""
+    if cfg.demo.dataset not in DATASETS:
+        raise UserError(f"demo.dataset={cfg.demo.dataset!r}; valid: {', '.join(DATASETS)}")
     out = Path(cfg.demo.out)
     results = []
     for stage, run in STAGES.items():

@@ -7,8 +7,12 @@ defaults:
 
 demo:
   out: ${paths.runs}/demo          # everything the demo writes goes below this folder
-  tasks: [Panda_Box_None_Push, Jaco_Plate_GoalWall_Shelf]   # training tasks (collected)
-  test_tasks: [Panda_Plate_GoalWall_Push]                  # zero-shot tasks (evaluated only)
-  transitions_per_task: 2000       # warmstart rows per task (per-task SAC)
-  train_steps: 200                 # updates per algorithm
+  dataset: scripted                # scripted (noisy expert episodes) | warmstart (per-task SAC)
+  noise: 0.1                       # the scripted expert's action noise (std per action entry)
+  tasks: [Panda_Box_None_Push, IIWA_Box_None_PickPlace]  # training tasks (collected)
+  test_tasks: [Panda_Box_None_PickPlace]   # zero-shot: the robot of one, the objective of the other
+  transitions_per_task: 20000      # rows per task (40 episodes of 500 steps)
+  train_steps: 6000                # updates per algorithm
+  episodes: 4                      # evaluation episodes per task
+  workers: 2                       # env processes of the collection
   algos: [bc, iql, cp_bc]

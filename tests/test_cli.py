@@ -13,6 +13,7 @@ from typer.testing import CliRunner
 from compo_offline.cli import app
 from compo_offline.config import compose
 from compo_offline.demo import run_demo
+from compo_offline.errors import UserError
 from compo_offline.resources import splits_dir
 
 COMMANDS = ("split", "collect", "train", "eval", "report", "data", "demo", "config")
@@ -134,7 +135,7 @@ def test_shorthands_equal_overrides(runner: CliRunner) -> None:
 @pytest.mark.sim
 def test_demo_runs_every_stage_and_prints_the_report(tmp_path: Path) -> None:
     overrides = [f"paths.runs={tmp_path}", "demo.transitions_per_task=300", "demo.train_steps=20",
-                 "demo.algos=[bc,cp_bc]", "env.horizon=40"]  # fmt: skip
+                 "demo.algos=[bc,cp_bc]", "env.horizon=40", "demo.episodes=1"]  # fmt: skip
     lines: list[str] = []
     results = run_demo(compose("demo", overrides), echo=lines.append)
     assert [r.stage for r in results] == ["split", "collect", "train", "eval", "report"]
@@ -143,18 +144,20 @@ def test_demo_runs_every_stage_and_prints_the_report(tmp_path: Path) -> None:
     ]
     out = tmp_path / "demo"
     assert len(list((out / "splits").glob("*/*.json"))) == 34
-    assert len(list((out / "data" / "warmstart").glob("*/data.hdf5"))) == 2
-    runs = out / "runs" / "warmstart" / "custom-demo_split"
+    assert len(list((out / "data" / "scripted").glob("*/data.hdf5"))) == 2
+    runs = out / "runs" / "scripted" / "custom-demo_split"
     assert len(list(runs.glob("*/seed_0/policy.pt"))) == 2
     for algo in ("bc", "cp_bc"):
         episodes = (runs / algo / "seed_0" / "eval" / "episodes.csv").read_text().splitlines()
         assert len(episodes) == 1 + 3  # header, 2 train tasks and 1 zero-shot task
     table = results[-1].detail
-    assert "| warmstart | custom-demo_split | BC | 1 |" in table and "CP-BC" in table
+    assert "| scripted | custom-demo_split | BC | 1 |" in table and "CP-BC" in table
     assert (out / "runs" / "report" / "results.png").is_file()
     # a second run reuses what is there
     again = run_demo(compose("demo", overrides), echo=lines.append)
     assert again[-1].detail == table
+    with pytest.raises(UserError, match=r"demo\.dataset='expert'; valid: scripted, warmstart"):
+        run_demo(compose("demo", [*overrides, "demo.dataset=expert"]), echo=lines.append)
 
 
 _IMPORT_PROBE = """
