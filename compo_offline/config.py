@@ -246,7 +246,7 @@ class DemoOptions:
     )
     test_tasks: list[str] = field(default_factory=lambda: ["Panda_Box_None_PickPlace"])
     transitions_per_task: int = 20_000
-    train_steps: int = 6000
+    train_steps: int = 10_000
     episodes: int = 4  # evaluation episodes per task
     workers: int = 2  # env processes of the collection
     algos: list[str] = field(default_factory=lambda: ["bc", "iql", "cp_bc"])
