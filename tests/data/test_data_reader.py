@@ -66,7 +66,7 @@ def test_unknown_dataset_names_the_valid_ones() -> None:
         canonical_dataset("medium_replay")
     assert str(err.value) == (
         "unknown dataset 'medium_replay'; valid: expert, medium, warmstart, random, "
-        "medium-replay-subsampled, medium-replay (= medium-replay-subsampled), "
+        "medium-replay-subsampled, scripted, medium-replay (= medium-replay-subsampled), "
         "med-replay-subs (= medium-replay-subsampled)"
     )
 
