@@ -4,7 +4,12 @@ from __future__ import annotations
 
 from typing import Any
 
+from compo_offline.threads import configure_openmp
+
 __version__ = "0.1.0"
+
+# Before anything imports torch: its OpenMP reads the wait policy once, when it loads.
+configure_openmp()
 
 
 def __getattr__(name: str) -> Any:
