@@ -123,6 +123,7 @@ class PPOConfig:
     stop_when_reached: bool = True  # stop once every task reached every target
     network: Any = None  # the actor-critic's network config (compositional)
     checkpoint: str | None = None  # collect from this agent instead of training one
+    threads: int | None = None  # torch threads of the update (None: one per usable CPU)
 
 
 @dataclass
@@ -139,6 +140,7 @@ class SACConfig:
     update_every: int = 50
     hidden_sizes: list[int] = field(default_factory=lambda: [256, 256])
     checkpoint: str | None = None  # collect from this agent instead of training one
+    threads: int | None = None  # torch threads of the update (None: 1, batches are small)
 
 
 @dataclass
@@ -201,7 +203,7 @@ class TrainOptions:
     cache_dir: str | None = None  # memory-mapped .npy cache for data larger than RAM
     bf16: bool = False  # bfloat16 autocast
     compile: bool = False  # torch.compile the networks
-    threads: int | None = None  # torch threads (None: torch's default)
+    threads: int | None = None  # torch threads (None: one per usable CPU, compo_offline.threads)
 
 
 @dataclass
@@ -480,7 +482,9 @@ _RANGES: Final[tuple[tuple[Callable[[Any], bool], str, tuple[str, ...]], ...]] =
         "behaviour.replay_size", "behaviour.update_every", "behaviour.steps_per_epoch",
         "behaviour.train_pi_iters", "behaviour.train_v_iters", "behaviour.success_window",
     )),
-    (_optional_positive, "null or >= 1", ("train.eval_every",)),
+    (_optional_positive, "null or >= 1", (
+        "train.eval_every", "train.threads", "behaviour.threads",
+    )),
     (_positive_real, "a finite number > 0", (
         "algo.learning_rate", "algo.actor_learning_rate", "algo.critic_learning_rate",
         "algo.adam_eps", "algo.max_weight", "behaviour.learning_rate", "behaviour.pi_lr",

@@ -2,8 +2,10 @@
 
 - The CPUs a process may use are its affinity mask (`os.sched_getaffinity`), which taskset,
   cgroup cpusets and Slurm's `--cpus-per-task` restrict; not the machine's cores.
-- The default thread count is those CPUs shared among the processes that run at once, or
-  `OMP_NUM_THREADS` when the user set it. `train.threads` / `behaviour.threads` override it.
+- The default thread count of training and of the PPO update is one per usable CPU, or
+  `OMP_NUM_THREADS` when the user set it; `train.threads` / `behaviour.threads` override it.
+  Small-batch work stays on one thread: SAC's updates (batch 100), a snapshot's batch-1
+  rollout, and every policy call while an env pool steps (`envs.vector.single_torch_thread`).
 - The wait policy: torch's bundled GNU OpenMP (libgomp) spins ~300,000 times at the end of every
   parallel region before it sleeps. When another process holds one of the cores, the thread on
   that core gets a time slice now and then, and every region waits for it: on 2 cores beside one
@@ -23,7 +25,7 @@ This module imports nothing heavy: `compo --help` never loads torch.
 from __future__ import annotations
 
 import os
-from collections.abc import MutableMapping
+from collections.abc import Mapping, MutableMapping
 from typing import Final
 
 WAIT_POLICY: Final = "PASSIVE"
@@ -37,15 +39,12 @@ def usable_cpus() -> int:
         return os.cpu_count() or 1
 
 
-def default_threads(processes: int = 1, environ: MutableMapping[str, str] = os.environ) -> int:
-    """Torch threads per process when `processes` share this process's CPUs.
-
-    `OMP_NUM_THREADS`, when set to a positive integer, is the user's choice and wins.
-    """
+def default_threads(environ: Mapping[str, str] = os.environ) -> int:
+    """Torch threads of a process: one per usable CPU, or `OMP_NUM_THREADS` if the user set it."""
     given = environ.get("OMP_NUM_THREADS", "").strip()
     if given.isdigit() and int(given) > 0:
         return int(given)
-    return max(1, usable_cpus() // max(1, processes))
+    return usable_cpus()
 
 
 def configure_openmp(environ: MutableMapping[str, str] = os.environ) -> None:
@@ -53,11 +52,11 @@ def configure_openmp(environ: MutableMapping[str, str] = os.environ) -> None:
     environ.setdefault("OMP_WAIT_POLICY", WAIT_POLICY)
 
 
-def use_threads(threads: int | None, *, processes: int = 1) -> int:
-    """Set torch's CPU thread count: `threads`, or the default for `processes`; returns it."""
+def use_threads(threads: int | None) -> int:
+    """Set torch's CPU thread count to `threads` (None: `default_threads()`); returns it."""
     import torch
 
-    count = default_threads(processes) if threads is None else int(threads)
+    count = default_threads() if threads is None else int(threads)
     if count < 1:
         raise ValueError(f"threads must be >= 1, got {count}")
     torch.set_num_threads(count)

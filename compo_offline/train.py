@@ -43,6 +43,7 @@ from compo_offline.io import FolderLock, atomic_write_bytes, atomic_write_text, 
 from compo_offline.resources import splits_dir
 from compo_offline.splits import Split, canonical_family, find_split_file, load_task_list
 from compo_offline.tasks import ACTION_DIM, OBS_DIM, Task
+from compo_offline.threads import use_threads
 
 CHECKPOINT = "checkpoint.pt"
 CONFIG = "config.yaml"
@@ -389,8 +390,7 @@ def _train(
     device = resolve_device(cfg.device)
     _check_batch_memory(len(split.train) * opts.batch_per_task, opts)
     _prepare_run_dir(cfg, directory, split, resume)
-    if opts.threads is not None:
-        torch.set_num_threads(opts.threads)
+    use_threads(opts.threads)
     replay = load_tasks(
         cfg.data.root,
         cfg.dataset.name,

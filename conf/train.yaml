@@ -17,4 +17,4 @@ train:
   cache_dir: null            # memory-mapped .npy cache, for data larger than RAM
   bf16: false                # bfloat16 autocast
   compile: false             # torch.compile the networks
-  threads: null              # torch threads (null: torch's default)
+  threads: null              # torch threads (null: one per CPU this process may use)

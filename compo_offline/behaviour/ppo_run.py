@@ -46,6 +46,7 @@ from compo_offline.data.layout import task_dir
 from compo_offline.errors import UserError
 from compo_offline.io import FolderLock, atomic_write_text
 from compo_offline.tasks import ACTION_DIM, OBS_DIM, Task, task_set_label
+from compo_offline.threads import use_threads
 
 CONFIG: Final = "config.yaml"
 CHECKPOINT: Final = "checkpoint.pt"
@@ -169,7 +170,8 @@ class PPORun:
     def _settings(self) -> dict[str, Any]:
         behaviour = OmegaConf.to_container(self.behaviour, resolve=True)
         assert isinstance(behaviour, dict)
-        behaviour.pop("checkpoint", None)
+        for key in ("checkpoint", "threads"):  # where it collects from, how fast: same run
+            behaviour.pop(key, None)
         env = OmegaConf.to_container(self.cfg.env, resolve=True)
         return {
             "behaviour": behaviour,
@@ -310,6 +312,7 @@ class PPORun:
         from compo_offline.envs import VectorEnv
         from compo_offline.train import resolve_device
 
+        use_threads(self.behaviour.threads)  # the env workers wait while the update runs
         device = resolve_device(self.cfg.device)
         agent = MultiTaskPPO(
             self.behaviour, self.behaviour.network, OBS_DIM, ACTION_DIM, device, self.seed

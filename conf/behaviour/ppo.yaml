@@ -24,3 +24,4 @@ success_window: 10    # a task's success rate: over its last this many training 
 record_replay: true   # keep every transition of a task until it reaches the medium target
 stop_when_reached: true  # stop training once every task reached every target
 checkpoint: null      # collect from this PPO run directory (or snapshot file) instead of training
+threads: null         # torch threads of the update (null: one per usable CPU)

@@ -11,3 +11,4 @@ update_after: 1000
 update_every: 50
 hidden_sizes: [256, 256]
 checkpoint: null      # collect from this agent instead of training one
+threads: null         # torch threads of the update (null: 1, its batches are too small to split)
