@@ -186,7 +186,7 @@ def collect_warmstart_task(cfg: Any, task: Task, seed: int, progress: bool = Tru
     from compo_offline.behaviour.sac import train_sac
     from compo_offline.threads import use_threads
 
-    # Batches of 100 are too small to split: one thread ran 1.25x as fast as two on free cores.
+    # Batches of 100 are too small to split over threads (BENCHMARKS.md, bench_threads.py).
     use_threads(1 if cfg.behaviour.threads is None else cfg.behaviour.threads)
     sac_cfg = OmegaConf.merge(cfg.behaviour, {"steps": int(cfg.transitions_per_task)})
     policy = {

@@ -10,13 +10,13 @@
   parallel region before it sleeps. When another process holds one of the cores, the thread on
   that core gets a time slice now and then, and every region waits for it: on 2 cores beside one
   busy process, torch's 2 spinning threads made a CP-IQL update 11x slower than one thread.
-  `OMP_WAIT_POLICY=PASSIVE` puts waiting threads to sleep at once, which costs nothing
-  measurable on free cores (BENCHMARKS.md, `scripts/bench_threads.py`).
+  `OMP_WAIT_POLICY=PASSIVE` puts waiting threads to sleep at once (BENCHMARKS.md,
+  `scripts/bench_threads.py`).
 
 libgomp reads `OMP_WAIT_POLICY` once, when it is loaded by `import torch`; setting it later has
 no effect (`OMP_DISPLAY_ENV=VERBOSE` shows the spin count it took). So `compo_offline/__init__.py`
 calls `configure_openmp()` before any module imports torch. Processes started from here (env
-workers, collection workers) inherit the variable, which is what they want too. A user's own
+and collection workers) inherit the variable: they share the same cores, so it suits them too. A user's own
 `OMP_WAIT_POLICY` (or `GOMP_SPINCOUNT`, which libgomp lets win over the policy) is kept.
 
 This module imports nothing heavy: `compo --help` never loads torch.
