@@ -16,8 +16,8 @@
 libgomp reads `OMP_WAIT_POLICY` once, when it is loaded by `import torch`; setting it later has
 no effect (`OMP_DISPLAY_ENV=VERBOSE` shows the spin count it took). So `compo_offline/__init__.py`
 calls `configure_openmp()` before any module imports torch. Processes started from here (env
-and collection workers) inherit the variable: they share the same cores, so it suits them too. A user's own
-`OMP_WAIT_POLICY` (or `GOMP_SPINCOUNT`, which libgomp lets win over the policy) is kept.
+and collection workers) inherit the variable: they share the same cores, so it suits them too.
+A user's own `OMP_WAIT_POLICY` (or `GOMP_SPINCOUNT`, which libgomp lets win over it) is kept.
 
 This module imports nothing heavy: `compo --help` never loads torch.
 """
