@@ -50,7 +50,8 @@ def python(code: str, env: dict[str, str], cpus: set[int] | None = None) -> str:
 
 def clean_env(**extra: str) -> dict[str, str]:
     """This environment without the OpenMP variables a test sets itself."""
-    env = {k: v for k, v in os.environ.items() if k not in ("OMP_WAIT_POLICY", "OMP_NUM_THREADS")}
+    ours = ("OMP_WAIT_POLICY", "OMP_NUM_THREADS", "GOMP_SPINCOUNT")
+    env = {k: v for k, v in os.environ.items() if k not in ours}
     return {**env, **extra}
 
 
