@@ -6,12 +6,14 @@ million bad rows still gives one line per key and kind.
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from compo_offline.data.format import DatasetError, Problem, episode_ends
+from compo_offline.data.format import META_FILE, DatasetError, Problem, episode_ends
+from compo_offline.io import sha256_file
 from compo_offline.tasks import HORIZON, ONE_HOT_KEYS, Task, observation_layout
 
 # (low, high) of the keys whose values have a published range; outside it is a warning.
@@ -144,3 +146,27 @@ class RowChecks:
         if errors:
             more = f" (and {len(errors) - 1} more problems)" if len(errors) > 1 else ""
             raise DatasetError(f"{errors[0].describe()}{more}; `compo data verify` lists them all")
+
+
+def meta_problems(path: Path, rows: int, *, checksum: bool = True) -> list[Problem]:
+    """Compare a data file of `rows` rows with the `meta.json` beside it, when there is one.
+
+    `checksum=False` skips the sha256, which reads the whole file.
+    """
+    meta_path = path.parent / META_FILE
+    if not meta_path.is_file():
+        return []
+    try:
+        meta = json.loads(meta_path.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as err:
+        return [Problem(meta_path, f"not readable JSON: {' '.join(str(err).split())}")]
+    if not isinstance(meta, dict):
+        return [Problem(meta_path, "not a JSON object")]
+    problems = []
+    if checksum and "sha256" in meta and meta["sha256"] != sha256_file(path):
+        problems.append(
+            Problem(path, f"sha256 checksum does not match {META_FILE} (the file changed)")
+        )
+    if "rows" in meta and meta["rows"] != rows:
+        problems.append(Problem(meta_path, f"says {meta['rows']} rows, the file has {rows}"))
+    return problems

@@ -1,6 +1,7 @@
 """`compo data info`: tasks, rows, episodes, success rate and returns of each dataset at a path.
 
-Reads only the flags and rewards of each file (and checks those); `verify` checks everything.
+Reads only the flags and rewards of each file and checks those, and the row count of meta.json;
+`verify` checks everything.
 """
 
 from __future__ import annotations
@@ -13,10 +14,10 @@ from pathlib import Path
 
 import numpy as np
 
-from compo_offline.data.checks import RowChecks
+from compo_offline.data.checks import RowChecks, meta_problems
 from compo_offline.data.format import EpisodeStats, success_flags
 from compo_offline.data.layout import DataFile, discover
-from compo_offline.data.reader import TaskFile
+from compo_offline.data.reader import FileProblem, TaskFile
 
 
 @dataclass(frozen=True)
@@ -57,6 +58,9 @@ def task_info(file: DataFile) -> TaskInfo:
         data.read("rewards", slice(0, data.rows), rewards)
         checks.values("rewards", 0, rewards)
         checks.raise_errors()
+        problems = meta_problems(file.path, data.rows, checksum=False)  # a checksum reads all
+        if problems:
+            raise FileProblem(*problems)
         success = success_flags(rewards, flags.successes)
         return TaskInfo(
             file.path,

@@ -24,7 +24,7 @@ from typing import Final
 
 import numpy as np
 
-from compo_offline.data.checks import RowChecks
+from compo_offline.data.checks import RowChecks, meta_problems
 from compo_offline.data.format import (
     DTYPES,
     STORED_KEYS,
@@ -35,7 +35,7 @@ from compo_offline.data.format import (
 )
 from compo_offline.data.layout import canonical_dataset, find_task_file
 from compo_offline.data.npy import NpyStream
-from compo_offline.data.reader import Flags, TaskFile
+from compo_offline.data.reader import FileProblem, Flags, TaskFile
 from compo_offline.io import make_folder
 from compo_offline.tasks import Task, parse_tasks
 
@@ -132,11 +132,17 @@ def _read_flags(file: TaskFile, source: Source) -> tuple[RowChecks, Flags]:
 
 
 def _scan(sources: Sequence[Source]) -> tuple[np.ndarray, np.ndarray]:
-    """Rows and valid rows of each source (reads only the flags), checking every file first."""
+    """Rows and valid rows of each source (reads the flags), checking every file first.
+
+    The values are checked as they are loaded; meta.json's row count and sha256 here.
+    """
     rows, valid = [], []
     for source in sources:
         with TaskFile(source.path) as file:
             _, flags = _read_flags(file, source)
+            problems = meta_problems(source.path, file.rows)
+            if problems:
+                raise FileProblem(*problems)
             rows.append(file.rows)
             valid.append(int(valid_mask(flags.terminals, flags.ends).sum()))
     return np.asarray(rows, dtype=np.int64), np.asarray(valid, dtype=np.int64)

@@ -10,18 +10,16 @@ rewards outside [0, 1], a row count other than the expected one.
 
 from __future__ import annotations
 
-import json
 import os
 from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
-from compo_offline.data.checks import RowChecks
-from compo_offline.data.format import META_FILE, Problem, row_shape
+from compo_offline.data.checks import RowChecks, meta_problems
+from compo_offline.data.format import Problem, row_shape
 from compo_offline.data.layout import DataFile, discover
 from compo_offline.data.reader import FileProblem, TaskFile
-from compo_offline.io import sha256_file
 from compo_offline.tasks import HORIZON
 
 
@@ -83,7 +81,7 @@ def verify_file(
         problems.append(
             Problem(file.path, f"{rows} rows, expected {expect_rows}", "observations", None, True)
         )
-    return problems + _check_meta(file.path, rows)
+    return problems + meta_problems(file.path, rows)
 
 
 _NEXT_MESSAGE = (
@@ -122,24 +120,3 @@ def _check_values(data: TaskFile, checks: RowChecks, ends: np.ndarray) -> None:
         if len(wrong):
             checks.note("next_observations", "next", wrong, part.start, _NEXT_MESSAGE)
         carried = None if ends[part.stop - 1] else following[-1]
-
-
-def _check_meta(path: Path, rows: int) -> list[Problem]:
-    """Compare the file with the `meta.json` beside it, when there is one."""
-    meta_path = path.parent / META_FILE
-    if not meta_path.is_file():
-        return []
-    try:
-        meta = json.loads(meta_path.read_text(encoding="utf-8"))
-    except (OSError, ValueError) as err:
-        return [Problem(meta_path, f"not readable JSON: {' '.join(str(err).split())}")]
-    if not isinstance(meta, dict):
-        return [Problem(meta_path, "not a JSON object")]
-    problems = []
-    if "sha256" in meta and meta["sha256"] != sha256_file(path):
-        problems.append(
-            Problem(path, f"sha256 checksum does not match {META_FILE} (the file changed)")
-        )
-    if "rows" in meta and meta["rows"] != rows:
-        problems.append(Problem(meta_path, f"says {meta['rows']} rows, the file has {rows}"))
-    return problems

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from collections.abc import Callable
 from pathlib import Path
 
@@ -309,3 +310,33 @@ def test_a_missing_path_is_a_user_error(tmp_path: Path, runner: CliRunner) -> No
         2,
         f"error: no data.hdf5 below {tmp_path}; expected <root>/<dataset>/<Task>/data.hdf5\n",
     )
+
+
+@pytest.mark.parametrize("change", ["a value", "meta.json's row count"])
+def test_loading_refuses_a_file_that_contradicts_its_meta_json(
+    tmp_path: Path, runner: CliRunner, change: str
+) -> None:
+    import json
+
+    write_task(tmp_path, "expert", TASK, 3)
+    path = _file(tmp_path)
+    if change == "a value":
+        with h5py.File(path, "r+") as f:
+            f["rewards"][0] = 0.5
+        message = f"{path}: sha256 checksum does not match meta.json (the file changed)"
+    else:
+        meta = json.loads((path.parent / "meta.json").read_text())
+        rows = meta["rows"]
+        (path.parent / "meta.json").write_text(json.dumps({**meta, "rows": rows + 1}))
+        message = f"{path.parent / 'meta.json'}: says {rows + 1} rows, the file has {rows}"
+    with pytest.raises(DatasetError, match=re.escape(message)):
+        load_tasks(tmp_path, "expert", [TASK])
+    args = ["data", "export", str(tmp_path), "--dataset", "expert", "--format", "npz", "--out",
+            str(tmp_path / "x.npz")]  # fmt: skip
+    result = runner.invoke(app, args)
+    assert result.exit_code == 2 and result.output == f"error: {message}\n"
+    info = runner.invoke(app, ["data", "info", str(tmp_path)])
+    if change == "a value":  # info reads no checksum (README)
+        assert info.exit_code == 0, info.output
+    else:
+        assert info.exit_code == 2 and info.output == f"error: {message}\n"
