@@ -21,7 +21,12 @@ class DiskFull(UserError):
     """A write failed, or would fail, for lack of disk space; nothing half-written is left."""
 
 
+class UnwritableFolder(UserError):
+    """An output folder that cannot be created or written."""
+
+
 _NO_SPACE: Final = (errno.ENOSPC, errno.EDQUOT)
+_NOT_WRITABLE: Final = (errno.EACCES, errno.EPERM, errno.EROFS, errno.ENOTDIR)
 
 
 def format_size(size: float) -> str:
@@ -48,16 +53,19 @@ def check_free_space(path: str | os.PathLike[str], needed: int, what: str) -> No
 
 
 @contextmanager
-def full_disk_reported(path: str | os.PathLike[str]) -> Iterator[None]:
-    """Turn a failed write for lack of space inside the block into one DiskFull line."""
+def write_errors_reported(path: str | os.PathLike[str]) -> Iterator[None]:
+    """Turn a write inside the block that fails for lack of space or permission into one line."""
     try:
         yield
     except OSError as err:
-        if err.errno not in _NO_SPACE:
-            raise
-        raise DiskFull(
-            f"no space left on device writing {path}; {format_size(free_bytes(path))} free"
-        ) from None
+        if err.errno in _NO_SPACE:
+            raise DiskFull(
+                f"no space left on device writing {path}; {format_size(free_bytes(path))} free"
+            ) from None
+        if err.errno in _NOT_WRITABLE:
+            where = err.filename if err.filename is not None else path
+            raise UnwritableFolder(f"cannot write {where}: {err.strerror}") from None
+        raise
 
 
 def atomic_write_text(path: str | os.PathLike[str], text: str) -> Path:
@@ -74,7 +82,7 @@ def atomic_write_bytes(path: str | os.PathLike[str], data: bytes | memoryview) -
     target.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
     try:
-        with full_disk_reported(target):
+        with write_errors_reported(target):
             _write_fd(fd, data)
         os.chmod(tmp, 0o666 & ~_umask())  # mkstemp creates 0600; give the file normal permissions
         os.replace(tmp, target)
@@ -119,9 +127,9 @@ class FolderLock:
     def __init__(self, folder: str | os.PathLike[str], what: str) -> None:
         import fcntl
 
-        self.path = path = Path(folder) / LOCK_FILE
-        path.parent.mkdir(parents=True, exist_ok=True)
-        self._fd: int | None = os.open(path, os.O_RDWR | os.O_CREAT, 0o666 & ~_umask())
+        self.path = path = make_folder(folder, what) / LOCK_FILE
+        with write_errors_reported(path):
+            self._fd: int | None = os.open(path, os.O_RDWR | os.O_CREAT, 0o666 & ~_umask())
         try:
             fcntl.flock(self._fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
@@ -153,10 +161,6 @@ class FolderLock:
         self.release()
 
 
-class UnwritableFolder(UserError):
-    """An output folder that cannot be created or written."""
-
-
 def make_folder(path: str | os.PathLike[str], what: str) -> Path:
     """Create `path` (and its parents) for writing `what`, or say in one line why not."""
     folder = Path(path)
@@ -165,5 +169,7 @@ def make_folder(path: str | os.PathLike[str], what: str) -> Path:
     except OSError as err:
         raise UnwritableFolder(f"cannot write {what} {folder}: {err.strerror or err}") from None
     if not os.access(folder, os.W_OK | os.X_OK):
-        raise UnwritableFolder(f"cannot write {what} {folder}: permission denied")
+        read_only = bool(os.statvfs(folder).f_flag & os.ST_RDONLY)
+        reason = "read-only file system" if read_only else "permission denied"
+        raise UnwritableFolder(f"cannot write {what} {folder}: {reason}")
     return folder

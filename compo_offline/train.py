@@ -39,7 +39,12 @@ from omegaconf import DictConfig, OmegaConf
 from compo_offline.algos import TensorBatch, algo_label, build_algorithm
 from compo_offline.config import differences, to_yaml
 from compo_offline.errors import UserError
-from compo_offline.io import FolderLock, atomic_write_bytes, atomic_write_text, full_disk_reported
+from compo_offline.io import (
+    FolderLock,
+    atomic_write_bytes,
+    atomic_write_text,
+    write_errors_reported,
+)
 from compo_offline.resources import splits_dir
 from compo_offline.splits import Split, canonical_family, find_split_file, load_task_list
 from compo_offline.tasks import ACTION_DIM, OBS_DIM, Task
@@ -367,7 +372,7 @@ def run_train(cfg: Any, *, resume: bool = False, progress: bool = True) -> Train
     if resume and not (directory / CHECKPOINT).exists() and not (directory / CONFIG).exists():
         raise TrainingError(f"nothing to resume: {directory} holds no run; train without --resume")
     # one process trains a run at a time; a full disk is one line
-    with FolderLock(directory, "run directory"), full_disk_reported(directory):
+    with FolderLock(directory, "run directory"), write_errors_reported(directory):
         return _train(cfg, split, directory, expert, expert_dataset, resume, progress)
 
 

@@ -31,7 +31,7 @@ from compo_offline.data.format import DatasetError, episode_ends
 from compo_offline.data.layout import canonical_dataset, discover, select
 from compo_offline.data.npy import NpyStream
 from compo_offline.data.replay import Replay, load_tasks
-from compo_offline.io import check_free_space, full_disk_reported
+from compo_offline.io import check_free_space, make_folder, write_errors_reported
 from compo_offline.tasks import ACTION_DIM, OBS_DIM, Task
 
 FORMATS: Final = ("minari", "npz")
@@ -58,7 +58,7 @@ def run_data_export(
     # HDF5 (Minari) may crash on a full disk rather than raise: check first (uncompressed bound)
     needed = replay.data_nbytes + (replay.observations.nbytes if fmt == "npz" else 0)
     check_free_space(out, needed, f"the {fmt} export of {replay.rows:,} rows")
-    with full_disk_reported(out):
+    with write_errors_reported(out):
         if fmt == "npz":
             return export_npz(replay, Path(out))
         return export_minari(replay, Path(out), f"{MINARI_NAMESPACE}/{name}-v0")
@@ -76,7 +76,7 @@ def export_npz(replay: Replay, out: Path) -> Path:
         "successes": (replay.successes, rows, np.bool_),
         "task_index": (replay.task_index, rows, replay.task_index.dtype.type),
     }
-    out.parent.mkdir(parents=True, exist_ok=True)
+    make_folder(out.parent, "the export folder")
     partial = out.with_name(f".{out.name}.{os.getpid()}.partial")
     try:
         with zipfile.ZipFile(partial, "w", zipfile.ZIP_STORED, allowZip64=True) as archive:
@@ -160,8 +160,9 @@ def export_minari(replay: Replay, out: Path, dataset_id: str) -> Path:
     if target.exists():
         raise DatasetError(f"{target} exists; remove it or export to another --out")
     partial = out / f".export-{os.getpid()}.partial"
+    make_folder(out, "the Minari datasets folder")
     shutil.rmtree(partial, ignore_errors=True)
-    partial.mkdir(parents=True)
+    partial.mkdir()
     spaces = {
         "observation_space": gym.spaces.Box(-np.inf, np.inf, (OBS_DIM,), np.float32),
         "action_space": gym.spaces.Box(-1.0, 1.0, (ACTION_DIM,), np.float32),

@@ -41,8 +41,8 @@ from compo_offline.io import (
     FolderLock,
     atomic_write_text,
     check_free_space,
-    full_disk_reported,
     sha256_file,
+    write_errors_reported,
 )
 from compo_offline.procs import parent_alive
 from compo_offline.tasks import Task
@@ -225,7 +225,7 @@ class DatasetWriter:
             raise ValueError("an episode ends with its last row, which is a terminal or a timeout")
         arrays["timeouts"] &= 1 - arrays["terminals"]  # the published convention
         try:
-            with full_disk_reported(self._partial):
+            with write_errors_reported(self._partial):
                 for key, array in arrays.items():
                     f = self._files[key]
                     data = memoryview(array.tobytes())
@@ -303,7 +303,7 @@ class DatasetWriter:
         raw_bytes = self.rows * sum(_row_bytes(key) for key in STORED_KEYS)
         check_free_space(self.folder, raw_bytes, f"{self.path} ({self.rows:,} rows)")
         try:
-            with full_disk_reported(self.path):
+            with write_errors_reported(self.path):
                 self._assemble(assembled)
         except BaseException:
             assembled.unlink(missing_ok=True)

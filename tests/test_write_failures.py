@@ -1,4 +1,5 @@
-"""A full disk, injected (OSError ENOSPC or too little free space): one line, no temporary left.
+"""Writes that fail: a full disk, injected (OSError ENOSPC or too little free space), and output
+folders that cannot be written. One line each, no temporary left.
 
 Collection (the writer), training (checkpoints) and both exports.
 """
@@ -6,6 +7,7 @@ Collection (the writer), training (checkpoints) and both exports.
 from __future__ import annotations
 
 import errno
+import os
 from pathlib import Path
 
 import h5py
@@ -132,3 +134,33 @@ def test_a_full_disk_in_an_export_is_one_line_and_leaves_no_partial(
     assert result.exit_code == 2
     _one_error_line(result.output, "no space left on device writing")
     assert not [p for p in (tmp_path / "out").rglob("*") if "partial" in p.name]
+
+
+def _unwritable(tmp_path: Path, kind: str) -> Path:
+    """A folder that cannot be written: below a regular file, or read-only (not as root)."""
+    if kind == "below a file":
+        (tmp_path / "blocker").write_text("")
+        return tmp_path / "blocker" / "out"
+    if os.geteuid() == 0:
+        pytest.skip("root writes into read-only folders")
+    folder = tmp_path / "read-only"
+    folder.mkdir(mode=0o500)
+    return folder
+
+
+@pytest.mark.parametrize("kind", ["below a file", "read-only"])
+@pytest.mark.parametrize("command", ["npz", "minari", "train"])
+def test_an_output_folder_that_cannot_be_written_is_one_line(
+    data_root: Path, split_file: Path, tmp_path: Path, kind: str, command: str
+) -> None:
+    out = _unwritable(tmp_path, kind)
+    if command == "train":
+        args = ["train", f"data.root={data_root}", f"paths.runs={out}", f"split={split_file}",
+                "train.steps=2", "train.batch_per_task=8"]  # fmt: skip
+    else:
+        target = out / "x.npz" if command == "npz" else out
+        args = ["data", "export", str(data_root), "--dataset", "expert", "--format", command,
+                "--out", str(target)]  # fmt: skip
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 2
+    _one_error_line(result.output, "cannot write ")
