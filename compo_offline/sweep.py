@@ -138,6 +138,34 @@ def _merge(sweep_dir: Path) -> SweepResult:
     return SweepResult(sweep_dir, index, jobs)
 
 
+def _check_jobs(command: str, hydra: Any, master: DictConfig) -> None:
+    """Expand the sweep as Hydra's basic sweeper will and type-check every job's config.
+
+    A bad value is one line before any job starts, not one failure per job.
+    """
+    from hydra._internal.core_plugins.basic_sweeper import BasicSweeper
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    params = master.hydra.sweeper.get("params") or {}
+    arguments = [*(f"{k}={v}" for k, v in params.items()), *master.hydra.overrides.task]
+    parser = OverridesParser.create(config_loader=hydra.config_loader)
+    parsed = parser.parse_overrides(arguments)
+    jobs = BasicSweeper.split_arguments(parsed, None)[0]
+    if not jobs:
+        empty = [o.input_line for o in parsed if o.is_sweep_override()]
+        raise ConfigError(
+            f"the sweep {' '.join(e for e in empty if e)} expands to no job; "
+            "give each swept key at least one value"
+        )
+    common = set.intersection(*(set(job) for job in jobs)) if len(jobs) > 1 else set()
+    for number, job in enumerate(jobs):
+        try:
+            typed_config(command, hydra.config_loader.load_sweep_config(master, list(job)))
+        except ConfigError as err:
+            own = " ".join(o for o in job if o not in common)
+            raise ConfigError(f"job {number} ({own}): {err}") from None
+
+
 def run_sweep(command: str, overrides: list[str], *, resume: bool = False) -> SweepResult:
     """Run the sweep of `command` the overrides describe; see the module docstring."""
     from hydra import initialize_config_dir
@@ -169,6 +197,7 @@ def run_sweep(command: str, overrides: list[str], *, resume: bool = False) -> Sw
             # composed once up front: bad overrides fail before any job, and it names the folder
             master = hydra.compose_config(command, args, run_mode=RunMode.MULTIRUN)
             sweep_dir = Path(str(master.hydra.sweep.dir))
+            _check_jobs(command, hydra, master)
             if sweep_dir.exists():  # another sweep of this command started in the same second
                 raise ConfigError(f"sweep folder {sweep_dir} exists already; start again")
             try:  # a job whose config Hydra cannot build fails the launch: merge what ran

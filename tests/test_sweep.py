@@ -207,3 +207,27 @@ def test_shorthand_options_become_sweep_overrides(
     assert all(
         {"algo=cp_iql", "dataset=medium"} <= set(j["overrides"]) for j in index(tmp_path, "train")
     )
+
+
+@pytest.mark.parametrize(
+    ("overrides", "message"),
+    [
+        (["seed=0,1", "train.steps=abc"], "error: job 0 (seed=0): train.steps: Value 'abc'"),
+        (["seed=0,1", "train.steps=0"], "error: job 0 (seed=0): train.steps=0 is out of range"),
+        (["seed=0,-1"], "error: job 1 (seed=-1): seed must be >= 0"),
+        (["seed=glob(*)"], "error: the sweep seed=glob(*) expands to no job"),
+    ],
+)  # fmt: skip
+def test_bad_sweep_values_are_one_line_before_any_job_starts(
+    runner: CliRunner,
+    tmp_path: Path,
+    cwd: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    overrides: list[str],
+    message: str,
+) -> None:
+    seen = no_run(monkeypatch)
+    result = runner.invoke(app, ["train", "-m", *overrides, f"paths.runs={tmp_path}"])
+    assert result.exit_code == 2, result.output
+    assert result.output.startswith(message) and result.output.count("\n") == 1, result.output
+    assert seen == [] and not (tmp_path / "sweeps").exists()
