@@ -281,6 +281,8 @@ def report(
     result = run_report(
         compose("report", merge_shorthands(overrides, runs=folders[0] if folders else None))
     )
+    for line in result.warnings:
+        typer.echo(f"warning: {line}", err=True)
     typer.echo(markdown_table(result.rows))
     for line in result.missing:
         typer.echo(line)

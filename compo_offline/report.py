@@ -72,6 +72,7 @@ class ReportResult:
     written: tuple[Path, ...]
     rows: tuple[ReportRow, ...]
     missing: tuple[str, ...]  # unevaluated runs, missing seeds and inconsistent runs, one a line
+    warnings: tuple[str, ...] = ()  # runs skipped for a torn episodes.csv
 
 
 @dataclass(frozen=True)
@@ -94,6 +95,8 @@ def _read_seed(path: Path, seed: str) -> _Seed:
             raise UserError(f"{path}: no column(s) {', '.join(sorted(absent))} in its header")
         try:
             for row in reader:
+                if None in row.values() or None in row:
+                    raise ValueError("not a whole row of the header's columns")
                 if row["group"] not in _SIDE:
                     raise ValueError(f"group {row['group']!r}; valid: {', '.join(_SIDE)}")
                 key = (_SIDE[row["group"]], Task.parse(row["task"]))
@@ -116,11 +119,22 @@ def _seed_key(seed: str) -> tuple[int, str]:
     return int(number), rest
 
 
-def _collect(runs: Path) -> tuple[dict[tuple[str, str, str], list[_Seed]], list[str]]:
-    """Evaluated seeds by (dataset, sampling, algo) labels, and the runs that cannot count."""
+def _torn(path: Path) -> bool:
+    """Whether a file's last line lacks its newline (the writer was stopped mid-row)."""
+    with path.open("rb") as f:
+        if f.seek(0, os.SEEK_END) == 0:
+            return False
+        f.seek(-1, os.SEEK_END)
+        return f.read(1) != b"\n"
+
+
+def _collect(
+    runs: Path,
+) -> tuple[dict[tuple[str, str, str], list[_Seed]], list[str], list[str]]:
+    """Evaluated seeds by (dataset, sampling, algo), the runs that cannot count, the warnings."""
     groups: dict[tuple[str, str, str], list[_Seed]] = defaultdict(list)
     mujoco: dict[str, list[str]] = defaultdict(list)  # version -> runs evaluated on it
-    problems = []
+    problems, warnings = [], []
     for directory in sorted(c.parent for c in runs.rglob("config.yaml") if c.is_file()):
         match = _SEED_DIR.fullmatch(directory.name)
         if match is None:
@@ -134,6 +148,13 @@ def _collect(runs: Path) -> tuple[dict[tuple[str, str, str], list[_Seed]], list[
                 f"inconsistent (skipped): {where}: its config.yaml says "
                 f"dataset {said[0]}, seed {said[1]}"
             )
+        elif (directory / EPISODES).is_file() and _torn(directory / EPISODES):
+            line = (
+                f"incomplete (skipped): {where}: the last row of {EPISODES.as_posix()} is cut "
+                f"(an interrupted evaluation); compo eval {where} completes it"
+            )
+            problems.append(line)
+            warnings.append(line)
         elif (directory / EPISODES).is_file():
             seed = directory.name.removeprefix("seed_")
             groups[dataset, sampling, algo].append(_read_seed(directory / EPISODES, seed))
@@ -146,7 +167,7 @@ def _collect(runs: Path) -> tuple[dict[tuple[str, str, str], list[_Seed]], list[
             f"{len(where)} run(s): {', '.join(where)}"
             for version, where in sorted(mujoco.items())
         )
-    return groups, problems
+    return groups, problems, warnings
 
 
 def _mujoco_version(settings: Path) -> str:
@@ -298,7 +319,7 @@ def run_report(cfg: Any, *, runs_dir: str | os.PathLike[str] | None = None) -> R
     if not runs.is_dir():
         raise UserError(f"no run directory {runs}; pass RUNS_DIR or paths.runs=...")
     out = Path(cfg.out) if cfg.out is not None else runs / "report"
-    groups, problems = _collect(runs)
+    groups, problems, warnings = _collect(runs)
     if not groups:
         found = f" ({len(problems)} run(s) without it)" if problems else ""
         raise UserError(
@@ -314,4 +335,4 @@ def run_report(cfg: Any, *, runs_dir: str | os.PathLike[str] | None = None) -> R
         atomic_write_text(out / "missing.txt", "".join(f"{line}\n" for line in missing)),
     ]
     _write_figure(out / "results.png", rows)
-    return ReportResult(out, (*written, out / "results.png"), tuple(rows), missing)
+    return ReportResult(out, (*written, out / "results.png"), tuple(rows), missing, tuple(warnings))

@@ -261,3 +261,29 @@ def test_report_never_imports_torch(runs: Path) -> None:
     )
     result = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True)
     assert result.stdout.splitlines()[-1] == "NO TORCH", result.stdout + result.stderr
+
+
+def test_a_torn_episodes_csv_is_warned_about_and_listed_missing(runs: Path) -> None:
+    torn = runs / "expert/uniform/bc/seed_1/eval/episodes.csv"
+    data = torn.read_bytes()
+    torn.write_bytes(data[: data.rfind(b",")])  # the last row cut before its env_seed
+    result = CliRunner().invoke(app, ["report", str(runs)])
+    assert result.exit_code == 0, result.output
+    line = (
+        "incomplete (skipped): expert/uniform/bc/seed_1: the last row of eval/episodes.csv is "
+        "cut (an interrupted evaluation); compo eval expert/uniform/bc/seed_1 completes it"
+    )
+    assert f"warning: {line}\n" in result.stderr
+    assert line in (runs / "report" / "missing.txt").read_text().splitlines()
+    bc = next(r for r in run_report(compose("report", [f"runs={runs}"])).rows
+              if r.algo == "bc" and r.dataset == "expert")  # fmt: skip
+    assert bc.seeds == ("0", "2")
+
+
+def test_a_short_row_inside_episodes_csv_is_one_line(runs: Path) -> None:
+    path = runs / "expert/uniform/bc/seed_1/eval/episodes.csv"
+    lines = path.read_text().splitlines()
+    lines[2] = lines[2].rpartition(",")[0].rpartition(",")[0]
+    path.write_text("\n".join(lines) + "\n")
+    with pytest.raises(UserError, match=r"episodes.csv, line 3: not a whole row"):
+        run_report(compose("report", [f"runs={runs}"]))
