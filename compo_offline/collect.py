@@ -117,7 +117,10 @@ def resolve_tasks(spec: Any) -> list[Task]:
     tasks = parse_tasks(list(spec))
     if not tasks:
         raise CollectionError("tasks=[] names no task")
-    return list(dict.fromkeys(tasks))
+    repeated = sorted({t.name for t in tasks if tasks.count(t) > 1})
+    if repeated:  # as export and training refuse them
+        raise CollectionError(f"tasks given more than once: {', '.join(repeated)}")
+    return tasks
 
 
 def shard_tasks(tasks: list[Task], shard: int, shards: int) -> list[Task]:

@@ -11,6 +11,7 @@ import pytest
 from compo_offline.collect import CollectionError, resolve_tasks, run_collect, shard_tasks
 from compo_offline.config import compose
 from compo_offline.data import DatasetWriter, verify_path
+from compo_offline.io import DiskFull
 from compo_offline.tasks import Task, all_tasks
 
 pytestmark = pytest.mark.sim
@@ -64,14 +65,13 @@ def test_an_interrupted_task_starts_over_without_its_old_rows(tmp_path: Path) ->
 
 def test_task_lists_and_refusals(tmp_path: Path) -> None:
     assert resolve_tasks("all") == all_tasks()
-    assert resolve_tasks(["IIWA_Box_None_Push", "IIWA_Box_None_Push"]) == [
-        Task.parse("IIWA_Box_None_Push")
-    ]
+    with pytest.raises(CollectionError, match=r"^tasks given more than once: IIWA_Box_None_Push$"):
+        resolve_tasks(["IIWA_Box_None_Push", "Jaco_Box_None_Push", "IIWA_Box_None_Push"])
     with pytest.raises(CollectionError, match="not 'all', a list"):
         resolve_tasks("nowhere.json")
     with pytest.raises(CollectionError, match="dataset=random has no behaviour agent here"):
         run_collect(compose("collect", ["dataset=random"]), progress=False)
-    with pytest.raises(CollectionError, match="not enough free disk"):
+    with pytest.raises(DiskFull, match="not enough free disk"):
         run_collect(config(tmp_path, "transitions_per_task=100000000000"), progress=False)
 
 
