@@ -457,8 +457,9 @@ def _collect_in_processes(
     """One process per task, `workers=` at a time; a bar over the tasks.
 
     Each job's process is its own, so a death names its task and signal. After a failure no
-    new task starts; the running ones finish (their work would be lost), then the first
-    failure is raised. Ctrl-C reaches only this process (workers ignore it), which stops them.
+    new task starts and the running ones finish (stopping them would waste their work); then
+    the first failure is raised. Ctrl-C reaches only this process (the jobs ignore it), which
+    stops them.
     """
     import multiprocessing as mp
     import os
@@ -522,18 +523,26 @@ def _run_job(
     from compo_offline.procs import exit_with_parent
 
     exit_with_parent(parent)
-    signal.signal(
-        signal.SIGINT, signal.SIG_IGN
-    )  # Ctrl-C reaches the whole group; the parent decides
+    # Ctrl-C reaches the whole process group; the parent decides when its jobs stop
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
         function(*args, progress=False)
         outcome: BaseException | None = None
-    except Exception as err:  # reported to the parent, which raises it
-        outcome = (
-            err
-            if isinstance(err, UserError)
-            else RuntimeError(
-                f"collecting {args[1]} raised in its worker:\n{traceback.format_exc()}"
-            )
+    except UserError as err:  # the parent raises it: one line
+        outcome = err if _round_trips(err) else UserError(str(err))
+    except Exception:
+        outcome = RuntimeError(
+            f"collecting {args[1]} raised in its worker:\n{traceback.format_exc()}"
         )
     sender.send(outcome)
+
+
+def _round_trips(err: BaseException) -> bool:
+    """Whether an exception survives pickling (one whose __init__ takes other arguments not)."""
+    import pickle
+
+    try:
+        pickle.loads(pickle.dumps(err))
+    except Exception:
+        return False
+    return True

@@ -152,3 +152,19 @@ def test_the_cli_prints_a_dead_env_worker_in_one_line(capsys: pytest.CaptureFixt
         capsys.readouterr().err
         == f"error: worker 1 (pid 7, tasks {TASKS[0]}) died: killed by SIGKILL\n"
     )
+
+
+def unpicklable_job(cfg: object, task: str, seed: int, progress: bool = False) -> None:
+    """A collection job failing with a user error whose __init__ takes other arguments."""
+    from compo_offline.data.format import Problem
+    from compo_offline.data.reader import FileProblem
+
+    raise FileProblem(Problem(Path(task), "broken"))
+
+
+def test_a_user_error_that_cannot_be_pickled_still_arrives_as_one_line() -> None:
+    from compo_offline.collect import _collect_in_processes
+    from compo_offline.errors import UserError
+
+    with pytest.raises(UserError, match=f"^{TASKS[0]}: broken$"):
+        _collect_in_processes(1, [(unpicklable_job, (None, TASKS[0], 0))], progress=False)
