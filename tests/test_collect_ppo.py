@@ -17,7 +17,7 @@ from compo_offline.behaviour.ppo_run import (
     replay_file,
 )
 from compo_offline.collect import resolve_tasks, run_collect
-from compo_offline.config import compose
+from compo_offline.config import ConfigError, compose
 from compo_offline.data import verify_path
 from compo_offline.data.subsample import subsample_episodes
 from compo_offline.tasks import Task, all_tasks, task_set_label
@@ -150,9 +150,8 @@ def test_collecting_from_a_given_agent_and_refusals(tmp_path: Path) -> None:
         run_collect(bad, progress=False)
     with pytest.raises(BehaviourRunError, match=r"other settings .*behaviour\.gamma"):
         run_collect(config(tmp_path, "expert", "behaviour.gamma=0.5", data="d"), progress=False)
-    with pytest.raises(BehaviourRunError, match=r"behaviour\.success_window must be >= 1, got 0"):
-        window = config(tmp_path, "expert", "behaviour.success_window=0", data="f")
-        run_collect(window, progress=False)
+    with pytest.raises(ConfigError, match=r"behaviour\.success_window=0 is out of range"):
+        config(tmp_path, "expert", "behaviour.success_window=0", data="f")
     with pytest.raises(BehaviourRunError, match="not trained on IIWA_Box_None_Push"):
         run_collect(
             config(tmp_path, "expert", f"behaviour.checkpoint={run}", task=PICK.replace(

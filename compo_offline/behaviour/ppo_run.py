@@ -151,10 +151,7 @@ class PPORun:
 
     def __init__(self, cfg: Any, tasks: list[Task]) -> None:
         self.cfg, self.tasks = cfg, tasks
-        self.behaviour = cfg.behaviour
-        for key in ("steps", "steps_per_epoch", "success_window"):
-            if self.behaviour[key] < 1:
-                raise BehaviourRunError(f"behaviour.{key} must be >= 1, got {self.behaviour[key]}")
+        self.behaviour = cfg.behaviour  # its ranges are the schema's (config.validate)
         self.dir = ppo_run_dir(cfg, tasks)
         self.seed = 0 if cfg.seed is None else int(cfg.seed)
         self.horizon = int(cfg.env.horizon)
