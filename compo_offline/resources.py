@@ -1,5 +1,7 @@
 """Where the shipped configs (`conf/`) and split lists (`splits/`) live.
 
+The paper's own 60 lists ship in `splits/published/`, with their licence notice.
+
 A wheel carries both inside the package; a source checkout (editable install) keeps them at
 the repository root, next to the package folder.
 """
@@ -26,3 +28,8 @@ def conf_dir() -> Path:
 def splits_dir() -> Path:
     """The committed split lists (seeds 0-9 of every family and element)."""
     return _shipped("splits")
+
+
+def published_splits_dir() -> Path:
+    """The paper's 60 lists, in its folders `default/`, `compositional/`, `holdout/` (MIT)."""
+    return splits_dir() / "published"

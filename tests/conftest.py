@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import pytest
@@ -19,11 +18,10 @@ def repo() -> Path:
 
 @pytest.fixture(scope="session")
 def published_splits() -> Path:
-    """The paper's 60 published lists (test data in ../shared/, never copied into the project)."""
-    root = Path(os.environ.get("COMPO_SHARED", REPO.parent / "shared")) / "published-splits"
-    if not root.is_dir():
-        pytest.skip(f"published split lists not found at {root}")
-    return root
+    """The paper's 60 published lists, shipped with the package."""
+    from compo_offline.resources import published_splits_dir
+
+    return published_splits_dir()
 
 
 @pytest.fixture
