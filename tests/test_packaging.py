@@ -43,8 +43,9 @@ def test_wheel_holds_configs_splits_and_the_console_script(wheel: Path) -> None:
     for member in ("conf/train.yaml", "conf/algo/cp_iql.yaml", "splits/uniform/split_0.json",
                    "splits/restricted/Trashcan_split_9.json"):  # fmt: skip
         assert f"compo_offline/{member}" in names
-    assert sum(n.startswith("compo_offline/splits/") and "/published/" not in n for n in names) == 340
-    published = [n for n in names if n.startswith("compo_offline/splits/published/")]
+    splits = [n for n in names if n.startswith("compo_offline/splits/")]
+    assert sum("/published/" not in n for n in splits) == 340
+    published = [n for n in splits if "/published/" in n]
     assert len(published) == 61 and "compo_offline/splits/published/LICENSE" in published
 
 
