@@ -179,6 +179,7 @@ class SharedConfig:
 @dataclass
 class SplitConfig(SharedConfig):
     out: str = "splits"  # output root of `compo split`
+    layout: str = "canonical"  # folder names: canonical (ours) or published (default/, holdout/)
 
 
 @dataclass
@@ -393,9 +394,19 @@ def _keys_at(schema: DictConfig, dotted: str) -> str:
 
 def validate(cfg: DictConfig, command: str) -> None:
     """Check the values that the schema's types cannot: names, element needs, seeds, device."""
-    from compo_offline.splits import ELEMENT_FAMILIES, SplitError, canonical_family
+    from compo_offline.splits import (
+        ELEMENT_FAMILIES,
+        LAYOUTS,
+        SplitError,
+        canonical_family,
+        split_source,
+    )
 
     try:
+        if cfg.split is not None:
+            split_source(cfg.split)
+        if command == "split" and cfg.layout not in LAYOUTS:
+            raise ConfigError(f"layout={cfg.layout!r}; valid: {', '.join(LAYOUTS)}")
         if cfg.element is not None:
             check_element(cfg.element)
         if cfg.sampling is not None:

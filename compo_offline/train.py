@@ -46,7 +46,13 @@ from compo_offline.io import (
     write_errors_reported,
 )
 from compo_offline.resources import splits_dir
-from compo_offline.splits import Split, canonical_family, find_split_file, load_task_list
+from compo_offline.splits import (
+    Split,
+    canonical_family,
+    find_split_file,
+    load_task_list,
+    split_source,
+)
 from compo_offline.tasks import ACTION_DIM, OBS_DIM, Task
 from compo_offline.threads import use_threads
 
@@ -82,9 +88,9 @@ class TrainResult:
 
 
 def sampling_label(cfg: Any) -> str:
-    """`uniform`, `restricted-IIWA`, ... or `custom-<file stem>` for `split=PATH`."""
+    """`uniform`, `restricted-IIWA`, ...; for `split=`, `custom-<file stem>` or `published-...`."""
     if cfg.split is not None:
-        return f"custom-{Path(cfg.split).stem}"
+        return split_source(cfg.split)[1]
     family = canonical_family(cfg.sampling.name)
     return f"{family}-{cfg.element}" if cfg.element is not None else family
 
@@ -98,9 +104,9 @@ def run_dir(cfg: Any) -> Path:
 
 
 def resolve_split(cfg: Any) -> Split:
-    """The task lists of the run: `split=PATH`, else the committed list of sampling × split_seed."""
+    """The task lists of the run: `split=`, else the committed list of sampling × split_seed."""
     if cfg.split is not None:
-        return load_task_list(cfg.split)
+        return load_task_list(split_source(cfg.split)[0])
     family = canonical_family(cfg.sampling.name)
     return load_task_list(find_split_file(splits_dir(), family, cfg.split_seed, cfg.element))
 

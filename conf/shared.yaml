@@ -16,5 +16,5 @@ paths:
 element: null         # held / restricted element for sampling=restricted|smallscale (e.g. IIWA)
 seed: 0               # experiment seed: split choice, initialisation and data sampling
 split_seed: ${seed}   # split list seed; as in the paper, the experiment seed picks it
-split: null           # path to any published-format split file; overrides sampling and split_seed
+split: null           # a split file, or published:default/<k> (the paper's lists); overrides sampling and split_seed
 device: auto          # auto (CUDA when available, else CPU) | cpu | cuda | cuda:<n>

@@ -9,3 +9,4 @@ defaults:
 
 seed: null
 out: splits           # output root: <out>/<family>/[<Element>_]split_<k>.json
+layout: canonical     # folder names; published: default/, holdout/ as the paper's code reads them

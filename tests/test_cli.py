@@ -57,6 +57,17 @@ def test_split_accepts_the_published_family_names(runner: CliRunner, tmp_path: P
     assert (tmp_path / "restricted/Box_split_1.json").is_file()
 
 
+def test_split_layout_published_writes_the_papers_folder_names(
+    runner: CliRunner, tmp_path: Path
+) -> None:
+    result = runner.invoke(app, ["split", "seed=3", "layout=published", f"out={tmp_path}"])
+    assert result.exit_code == 0, result.output
+    folders = {Path(p).relative_to(tmp_path).parts[0] for p in result.output.split()}
+    assert folders == {"default", "compositional", "holdout", "smallscale"}
+    written = tmp_path / "holdout" / "IIWA_split_3.json"
+    assert written.read_bytes() == (splits_dir() / "restricted/IIWA_split_3.json").read_bytes()
+
+
 @pytest.mark.parametrize(
     ("args", "message"),
     [
@@ -77,6 +88,9 @@ def test_split_accepts_the_published_family_names(runner: CliRunner, tmp_path: P
         (["eval", "a", "b"], "one RUN_DIR at most, got a, b"),
         (["eval", "eval.episodes=0"], "eval.episodes must be >= 1, got 0"),
         (["config", "fit"], "no config for command 'fit'"),
+        (["train", "split=published:holdout/Jaco/0"], "split=published:holdout/Jaco/0: not a published list; valid: published:default/<k>, published:compositional/<k>, published:holdout/<Element>/<k> (k 0-9, Element Hollowbox, IIWA, ObjectWall, PickPlace)"),
+        (["train", "split=published:default/10"], "split=published:default/10: not a published list"),
+        (["split", "layout=paper"], "layout='paper'; valid: canonical, published"),
     ],
 )  # fmt: skip
 def test_user_errors_are_one_line_and_exit_2(

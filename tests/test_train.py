@@ -13,7 +13,9 @@ from typer.testing import CliRunner
 
 from compo_offline.cli import app
 from compo_offline.config import compose
-from compo_offline.train import TrainingError, load_policy, run_dir, run_train
+from compo_offline.resources import published_splits_dir
+from compo_offline.splits import check_split_file
+from compo_offline.train import TrainingError, load_policy, resolve_split, run_dir, run_train
 
 
 def config(data_root: Path, runs: Path, split_file: Path, *extra: str):
@@ -112,6 +114,14 @@ def test_run_directory_names() -> None:
     assert run_dir(cfg) == Path("runs/expert/restricted-IIWA/cp_bc/seed_2")
     cfg = compose("train", ["dataset=medium-replay", "seed=1", "split_seed=4"])
     assert run_dir(cfg) == Path("runs/medium-replay/uniform/bc/seed_1-split_4")
+    cfg = compose("train", ["split=published:holdout/IIWA/2"])
+    assert run_dir(cfg) == Path("runs/expert/published-holdout-IIWA-2/bc/seed_0")
+
+
+def test_published_split_source_trains_on_the_papers_list() -> None:
+    cfg = compose("train", ["split=published:compositional/3"])
+    expected = check_split_file(published_splits_dir() / "compositional/split_3.json").split
+    assert resolve_split(cfg) == expected
 
 
 def test_cli_train(data_root: Path, split_file: Path, tmp_path: Path) -> None:
