@@ -111,6 +111,21 @@ def resolve_split(cfg: Any) -> Split:
     return load_task_list(find_split_file(splits_dir(), family, cfg.split_seed, cfg.element))
 
 
+def missing_data_message(missing: dict[Task, str], total: int, root: str) -> str:
+    """One short line for train tasks without data: how many, the first few, where, the fix."""
+    datasets = list(dict.fromkeys(missing.values()))
+    shown = ", ".join(
+        f"{task} ({dataset})" if len(datasets) > 1 else str(task)
+        for task, dataset in list(missing.items())[:3]
+    )
+    collect = " or ".join(f"compo collect --dataset {d}" for d in datasets)
+    return (
+        f"{len(missing)} of {total} train tasks have no {'/'.join(datasets)} data under "
+        f"{Path(root).absolute()} ({shown}{', ...' if len(missing) > 3 else ''}); run `{collect}`, "
+        "or extract the published archives there, or set data.root="
+    )
+
+
 def resolve_device(name: str) -> torch.device:
     """`auto` is CUDA when available, else CPU; a device this machine lacks is a TrainingError."""
     if name == "auto":
@@ -364,18 +379,15 @@ def run_train(cfg: Any, *, resume: bool = False, progress: bool = True) -> Train
     # Any split with an `expert` list is the compositional mix, a published file included.
     expert = list(split.expert or ())
     expert_dataset = (cfg.sampling.expert_dataset or "expert") if expert else cfg.dataset.name
-    missing = []
+    missing: dict[Task, str] = {}
     for task in split.train:
         dataset = expert_dataset if task in expert else cfg.dataset.name
         try:
             find_task_file(cfg.data.root, dataset, task)
         except UserError:
-            missing.append(f"{task} ({dataset})")
+            missing[task] = dataset
     if missing:
-        raise TrainingError(
-            f"{len(missing)} train task(s) of the split have no data under {cfg.data.root}: "
-            f"{', '.join(missing)}"
-        )
+        raise TrainingError(missing_data_message(missing, len(split.train), cfg.data.root))
     if resume and not (directory / CHECKPOINT).exists() and not (directory / CONFIG).exists():
         raise TrainingError(f"nothing to resume: {directory} holds no run; train without --resume")
     # one process trains a run at a time; a full disk is one line

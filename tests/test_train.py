@@ -15,7 +15,10 @@ from compo_offline.cli import app
 from compo_offline.config import compose
 from compo_offline.resources import published_splits_dir
 from compo_offline.splits import check_split_file
+from compo_offline.tasks import Task, all_tasks
 from compo_offline.train import TrainingError, load_policy, resolve_split, run_dir, run_train
+
+ALL_TASKS = set(all_tasks())
 
 
 def config(data_root: Path, runs: Path, split_file: Path, *extra: str):
@@ -100,13 +103,17 @@ def test_refusals(data_root: Path, split_file: Path, tmp_path: Path) -> None:
     changed = config(data_root, tmp_path, split_file, "train.steps=5", "algo.learning_rate=0.01")
     with pytest.raises(TrainingError, match=r"config differs in algo\.learning_rate"):
         run_train(changed, resume=True, progress=False)
-    missing = compose(
-        "train", [f"data.root={data_root}", f"paths.runs={tmp_path}", "train.steps=5"]
-    )
-    with pytest.raises(
-        TrainingError, match=r"train task\(s\) of the split have no data .*\(expert\)"
-    ):
+    empty = tmp_path / "empty"
+    missing = compose("train", [f"data.root={empty}", f"paths.runs={tmp_path}", "train.steps=5"])
+    with pytest.raises(TrainingError) as refused:
         run_train(missing, progress=False)
+    message = str(refused.value)
+    assert "\n" not in message and len(message) - len(str(empty)) <= 260, message
+    assert message.startswith(f"224 of 224 train tasks have no expert data under {empty} (")
+    listed = message.partition(f"{empty} (")[2].partition("); ")[0].split(", ")
+    assert [Task.parse(name) in ALL_TASKS for name in listed[:3]] == [True] * 3
+    assert listed[3:] == ["..."] and "; run `compo collect --dataset expert`, or" in message
+    assert message.endswith("or extract the published archives there, or set data.root=")
 
 
 def test_run_directory_names() -> None:
