@@ -4,9 +4,12 @@ Both hold the same transitions: the replay's valid rows. No next observation is 
 published data, so a truncated episode's last row (whose next observation is unknown) is left
 out, as D4RL's `qlearning_dataset` does.
 
-- npz: `observations`, `actions`, `next_observations`, `rewards`, `terminals`, `successes`,
-  `task_index` (one row per transition), `tasks` and `datasets` (one entry per task), written
-  member by member in blocks. A terminal row's `next_observations` repeats its observation.
+- npz: `observations`, `actions`, `next_observations`, `rewards`, `terminals`, `timeouts`,
+  `successes`, `task_index` (one row per transition), `tasks` and `datasets` (one entry per
+  task), written member by member in blocks. A terminal row's `next_observations` repeats its
+  observation. `timeouts` marks the last exported row of each truncated episode (the one before
+  the dropped row), so every episode ends in `terminals | timeouts`, as d3rlpy's `MDPDataset`
+  needs.
 - Minari (`composuite/<dataset>-v0` below `out`, the `MINARI_DATASETS_PATH` to load it from):
   one episode per stored episode. Minari wants each episode's final observation: for a
   truncated episode it is the observation of the dropped last row (exact), for a terminated one
@@ -64,6 +67,12 @@ def run_data_export(
         return export_minari(replay, Path(out), f"{MINARI_NAMESPACE}/{name}-v0")
 
 
+def truncated_ends(replay: Replay, rows: np.ndarray) -> np.ndarray:
+    """Of the valid `rows`, those that end a truncated episode: the next row is not exported."""
+    following = np.append(rows[1:], -1)
+    return ~np.asarray(replay.terminals[rows], dtype=bool) & (following != rows + 1)
+
+
 def export_npz(replay: Replay, out: Path) -> Path:
     """Write the valid transitions of `replay` to `out` (.npz), through a temporary name."""
     rows = np.asarray(replay.valid)
@@ -73,6 +82,7 @@ def export_npz(replay: Replay, out: Path) -> Path:
         "next_observations": (replay.observations, replay.next_rows(rows), np.float32),
         "rewards": (replay.rewards, rows, np.float32),
         "terminals": (replay.terminals, rows, np.bool_),
+        "timeouts": (truncated_ends(replay, rows), np.arange(len(rows)), np.bool_),
         "successes": (replay.successes, rows, np.bool_),
         "task_index": (replay.task_index, rows, replay.task_index.dtype.type),
     }

@@ -82,8 +82,14 @@ def test_npz_holds_the_valid_transitions(root: Path, runner: CliRunner) -> None:
     rows = replay.valid
     with np.load(out) as data:
         assert sorted(data.files) == sorted(
-            ["observations", "actions", "next_observations", "rewards", "terminals", "successes", "task_index", "tasks", "datasets"]
+            ["observations", "actions", "next_observations", "rewards", "terminals", "timeouts", "successes", "task_index", "tasks", "datasets"]
         )  # fmt: skip
+        # every episode ends (d3rlpy's MDPDataset asserts it): the 4 + 6 stored episodes
+        terminals, timeouts = data["terminals"], data["timeouts"]
+        assert (terminals | timeouts).sum() == 10 and (terminals | timeouts)[-1]
+        assert timeouts.any() and not (terminals & timeouts).any()
+        # a timeout row is the one before a truncated episode's dropped last row
+        assert replay.timeouts[rows[timeouts] + 1].all()
         np.testing.assert_array_equal(data["observations"], replay.observations[rows])
         np.testing.assert_array_equal(
             data["next_observations"], replay.observations[replay.next_rows(rows)]
