@@ -166,6 +166,8 @@ def export_minari(replay: Replay, out: Path, dataset_id: str) -> Path:
     import gymnasium as gym
     import minari
 
+    # Minari 0.5.3 sizes a dataset from a relative root wrongly (a doubled path): use absolute.
+    out = out.absolute()
     target = out / dataset_id
     if target.exists():
         raise DatasetError(f"{target} exists; remove it or export to another --out")

@@ -159,6 +159,24 @@ def test_minari_export_loads_offline(
     )
 
 
+def test_minari_export_to_a_relative_out_from_another_folder(
+    root: Path, runner: CliRunner, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    work = tmp_path / "work"
+    work.mkdir()
+    monkeypatch.chdir(work)
+    args = ["data", "export", str(root), "--dataset", "expert", "--format", "minari"]
+    result = runner.invoke(app, [*args, "--out", "minari/", f"tasks=[{TASKS[0]}]"])
+    assert result.exit_code == 0, result.output
+    written = work / "minari" / "composuite" / "expert-v0"
+    assert result.output == f"{written}\n" and (written / "data").is_dir()
+
+    import minari
+
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(work / "minari"))
+    assert minari.load_dataset("composuite/expert-v0").total_episodes == 4
+
+
 @pytest.mark.parametrize(
     ("args", "message"),
     [
