@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+import ast
+import importlib.util
 import os
+import re
 import subprocess
 import sys
 import zipfile
+from importlib.metadata import packages_distributions
 from pathlib import Path
 
 import pytest
@@ -33,6 +37,23 @@ def wheel(tmp_path_factory: pytest.TempPathFactory) -> Path:
     )
     (built,) = out.glob("compo_offline-*.whl")
     return built
+
+
+def test_what_minaris_hdf5_storage_imports_is_declared() -> None:
+    # minari 0.5.3 imports PIL there without requiring it; d3rlpy then says "minari is not
+    # installed" where Pillow is missing
+    spec = importlib.util.find_spec("minari.dataset._storages.hdf5_storage")
+    assert spec is not None and spec.origin is not None
+    tree = ast.parse(Path(spec.origin).read_text())
+    modules = {a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
+    modules |= {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.level == 0}
+    top = {str(m).partition(".")[0] for m in modules} - set(sys.stdlib_module_names) - {"minari"}
+    needed = {d.lower() for m in top for d in packages_distributions()[m]}
+    pyproject = (Path(__file__).parent.parent / "pyproject.toml").read_text()
+    block = re.search(r"^dependencies = \[(.*?)^\]", pyproject, re.DOTALL | re.MULTILINE)
+    assert block is not None
+    declared = {name.lower() for name in re.findall(r'^\s*"([\w.-]+)', block[1], re.MULTILINE)}
+    assert "pillow" in needed and needed <= declared
 
 
 def test_wheel_holds_configs_splits_and_the_console_script(wheel: Path) -> None:

@@ -11,9 +11,12 @@ out, as D4RL's `qlearning_dataset` does.
   the dropped row), so every episode ends in `terminals | timeouts`, as d3rlpy's `MDPDataset`
   needs.
 - Minari (`composuite/<dataset>-v0` below `out`, the `MINARI_DATASETS_PATH` to load it from):
-  one episode per stored episode. Minari wants each episode's final observation: for a
-  truncated episode it is the observation of the dropped last row (exact), for a terminated one
-  it is unknown and the last observation is repeated (a terminal transition never bootstraps).
+  one episode per stored episode. An export of one task records its Gymnasium id as the env spec,
+  so `recover_environment()` (and d3rlpy's `get_minari`) builds it; tasks are different
+  environments, so a multi-task export has no env spec and its description says so. Minari
+  wants each episode's final observation: for a truncated episode it is the observation of the
+  dropped last row (exact), for a terminated one it is unknown and the last observation is
+  repeated (a terminal transition never bootstraps).
   `infos["success"]` holds the success flag of each step, after a False for the reset.
 """
 
@@ -179,11 +182,22 @@ def export_minari(replay: Replay, out: Path, dataset_id: str) -> Path:
         "observation_space": gym.spaces.Box(-np.inf, np.inf, (OBS_DIM,), np.float32),
         "action_space": gym.spaces.Box(-1.0, 1.0, (ACTION_DIM,), np.float32),
     }
+    env_spec = None
+    if len(replay.tasks) == 1:
+        from compo_offline.envs import env_id
+
+        env_spec = gym.spec(env_id(replay.tasks[0]))
+        recovery = f"The env spec is {env_spec.id}."
+    else:
+        recovery = (
+            "No env spec: each task is its own environment (compo/<Task>-v0); export one task "
+            "to get a recoverable environment."
+        )
     description = (
         f"CompoSuite {', '.join(sorted(set(replay.datasets)))} data of "
         f"{len(replay.tasks)} tasks: {', '.join(t.name for t in replay.tasks)}. Truncated "
         "episodes lack their last stored step (its next observation is unknown); terminated "
-        "episodes repeat their last observation as the final one."
+        f"episodes repeat their last observation as the final one. {recovery}"
     )
     try:
         with _minari_root(partial), warnings.catch_warnings():
@@ -195,6 +209,7 @@ def export_minari(replay: Replay, out: Path, dataset_id: str) -> Path:
                     exported = minari.create_dataset_from_buffers(
                         dataset_id,
                         buffers,
+                        env=env_spec,  # Minari builds it once to check it
                         algorithm_name="compo-offline export",
                         author="compo-offline",
                         description=description,

@@ -131,6 +131,10 @@ def test_minari_export_loads_offline(
     assert dataset.total_steps == len(replay.valid)
     assert dataset.total_episodes == 10
     assert dataset.observation_space.shape == (93,) and dataset.action_space.shape == (8,)
+    assert dataset.spec.env_spec is None
+    assert (
+        "No env spec: each task is its own environment" in dataset.storage.metadata["description"]
+    )
     start = 0
     for ep in dataset.iterate_episodes():
         steps = len(ep.actions)
@@ -166,7 +170,7 @@ def test_minari_export_to_a_relative_out_from_another_folder(
     work.mkdir()
     monkeypatch.chdir(work)
     args = ["data", "export", str(root), "--dataset", "expert", "--format", "minari"]
-    result = runner.invoke(app, [*args, "--out", "minari/", f"tasks=[{TASKS[0]}]"])
+    result = runner.invoke(app, [*args, "--out", "minari/"])
     assert result.exit_code == 0, result.output
     written = work / "minari" / "composuite" / "expert-v0"
     assert result.output == f"{written}\n" and (written / "data").is_dir()
@@ -174,7 +178,29 @@ def test_minari_export_to_a_relative_out_from_another_folder(
     import minari
 
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(work / "minari"))
-    assert minari.load_dataset("composuite/expert-v0").total_episodes == 4
+    assert minari.load_dataset("composuite/expert-v0").total_episodes == 4 + 6
+
+
+@pytest.mark.sim
+def test_a_one_task_minari_export_recovers_its_environment(
+    root: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import minari
+
+    from compo_offline.data.export import run_data_export
+
+    written = run_data_export(root, "expert", [TASKS[1]], "minari", tmp_path / "minari")
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    dataset = minari.load_dataset("composuite/expert-v0")
+    assert written == tmp_path / "minari" / "composuite" / "expert-v0"
+    assert dataset.spec.env_spec.id == f"compo/{TASKS[1]}-v0"
+    env = dataset.recover_environment()
+    try:
+        assert env.unwrapped.task == TASKS[1]
+        obs, _ = env.reset(seed=0)
+        assert dataset.observation_space.contains(obs)
+    finally:
+        env.close()
 
 
 @pytest.mark.parametrize(
