@@ -178,8 +178,8 @@ _IMPORT_PROBE = """
 import sys
 from compo_offline.cli import app
 app({args!r}, standalone_mode=False)
-heavy = sorted(m for m in ("torch", "mujoco", "robosuite", "h5py", "minari") if m in sys.modules)
-print("HEAVY=" + ",".join(heavy))
+heavy = ("torch", "mujoco", "robosuite", "h5py", "minari", "gymnasium", "numpy")
+print("HEAVY=" + ",".join(m for m in heavy if m in sys.modules))
 """
 
 

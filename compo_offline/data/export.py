@@ -184,7 +184,7 @@ def export_minari(replay: Replay, out: Path, dataset_id: str) -> Path:
     }
     env_spec = None
     if len(replay.tasks) == 1:
-        from compo_offline.envs import env_id
+        from compo_offline.registration import env_id
 
         env_spec = gym.spec(env_id(replay.tasks[0]))
         recovery = f"The env spec is {env_spec.id}."

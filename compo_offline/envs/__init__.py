@@ -1,7 +1,8 @@
 """The 256 CompoSuite tasks as Gymnasium environments, and a process pool that steps many.
 
-`make(task)` builds one task; every task is also registered as `compo/<Task>-v0`. MuJoCo and
-robosuite are imported only when an environment is built.
+`make(task)` builds one task; every task is also registered as `compo/<Task>-v0` (see
+`compo_offline.registration`). MuJoCo and robosuite are imported only when an environment is
+built.
 """
 
 from __future__ import annotations
@@ -9,23 +10,15 @@ from __future__ import annotations
 import os
 from typing import TYPE_CHECKING, Any
 
-import gymnasium
-
 from compo_offline.envs.vector import InvalidCallError, VectorEnv, WorkerError
-from compo_offline.tasks import Task, all_tasks
+from compo_offline.registration import ENV_NAMESPACE, env_id
+from compo_offline.tasks import Task
 
 if TYPE_CHECKING:
     from compo_offline.envs.composuite import CompoSuiteEnv
 
-ENV_NAMESPACE = "compo"
-
 # Offscreen frames without a display; MuJoCo reads this when it is first imported.
 os.environ.setdefault("MUJOCO_GL", "egl")
-
-
-def env_id(task: str | Task) -> str:
-    """The Gymnasium id of a task, e.g. `compo/IIWA_Box_None_PickPlace-v0`."""
-    return f"{ENV_NAMESPACE}/{Task.parse(task).name}-v0"
 
 
 def make(
@@ -46,12 +39,3 @@ def make(
 
 
 __all__ = ["ENV_NAMESPACE", "InvalidCallError", "VectorEnv", "WorkerError", "env_id", "make"]
-
-for _task in all_tasks():
-    if env_id(_task) not in gymnasium.registry:
-        gymnasium.register(
-            id=env_id(_task),
-            entry_point="compo_offline.envs.composuite:CompoSuiteEnv",
-            kwargs={"task": _task.name},
-            disable_env_checker=True,
-        )

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 import math
+import subprocess
+import sys
 from collections.abc import Callable
 from pathlib import Path
 
@@ -365,6 +367,23 @@ def test_placements_stay_in_the_specified_ranges(
 
 def test_passes_gymnasium_env_checker(build_env: Build) -> None:
     check_env(build_env("Jaco_Dumbbell_GoalWall_Push"), skip_render_check=True)
+
+
+_MAKE_PROBE = """
+import {first}, {second}
+env = gymnasium.make("compo/IIWA_Box_None_Push-v0")
+print(env.unwrapped.task, env.reset(seed=0)[0].shape)
+"""
+
+
+@pytest.mark.parametrize("first", ["compo_offline", "gymnasium"])
+def test_gymnasium_make_works_after_import_compo_offline(first: str) -> None:
+    second = "gymnasium" if first == "compo_offline" else "compo_offline"
+    probe = _MAKE_PROBE.format(first=first, second=second)
+    result = subprocess.run(
+        [sys.executable, "-c", probe], capture_output=True, text=True, check=False
+    )
+    assert result.stdout == "IIWA_Box_None_Push (93,)\n", result.stderr
 
 
 def test_registered_gymnasium_ids() -> None:
