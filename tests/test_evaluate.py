@@ -251,6 +251,17 @@ def test_a_renderer_that_cannot_start_is_one_line_naming_mujoco_gl(
     assert "\n" not in str(err.value)
 
 
+def test_cli_eval_prints_no_robosuite_startup_notes(trained: Path, tmp_path: Path) -> None:
+    """The main process and both spawned workers build envs; none prints robosuite's notes."""
+    run = tmp_path / "run"
+    shutil.copytree(trained, run)
+    args = [sys.executable, "-m", "compo_offline", "eval", str(run), f"env.horizon={HORIZON}",
+            "device=cpu", "eval.workers=2"]  # fmt: skip
+    result = subprocess.run(args, capture_output=True, text=True, check=False)
+    assert result.returncode == 0, result.stderr
+    assert "robosuite" not in result.stderr, result.stderr
+
+
 @pytest.mark.slow
 def test_video_writes_a_gif_of_episode_0_per_task(evaluated, tmp_path: Path) -> None:
     """In a fresh process: MuJoCo picks its GL backend when first imported (osmesa here)."""

@@ -12,6 +12,7 @@ import contextlib
 import ctypes
 import functools
 import hashlib
+import logging
 import os
 import sys
 import tempfile
@@ -375,12 +376,39 @@ def warn_if_other_mujoco(version: str) -> None:
         )
 
 
+# robosuite's import-time notes about what this project does not use (a private macro file, the
+# robosuite_models robots, the mink IK of GR1): five lines in every process that builds an env.
+_ROBOSUITE_LOGGER: Final = "robosuite_logs"
+_ROBOSUITE_STARTUP_NOTES: Final = (
+    "No private macro file found!",
+    "It is recommended to use a private macro file",
+    "To setup, run: python ",
+    "Could not import robosuite_models.",
+    "Could not load the mink-based whole-body IK.",
+)
+
+
+class _RobosuiteStartupNotes(logging.Filter):
+    """Drops exactly robosuite's start-up notes; its other warnings pass."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not str(record.msg).startswith(_ROBOSUITE_STARTUP_NOTES)
+
+
+def quiet_robosuite_startup() -> None:
+    """Silence robosuite's start-up notes in this process (before robosuite is first imported)."""
+    logger = logging.getLogger(_ROBOSUITE_LOGGER)
+    if not any(isinstance(f, _RobosuiteStartupNotes) for f in logger.filters):
+        logger.addFilter(_RobosuiteStartupNotes())
+
+
 def compile_task(task: Task) -> tuple[Any, dict[str, Any]]:
     """Assemble and compile the MuJoCo model of `task`.
 
     Returns the `mujoco.MjModel` and the robosuite model parts whose names the env looks up
     (robot, gripper, object, goal marker, obstacle or None).
     """
+    quiet_robosuite_startup()
     import mujoco
     from robosuite.models.arenas import Arena
     from robosuite.models.bases import robot_base_factory
