@@ -392,11 +392,20 @@ def demo(overrides: Overrides = None, seed: SeedOpt = None, multirun: Multirun =
 def show_config(
     command: Annotated[str, typer.Argument(help="split, collect, train, eval, report or demo.")],
     overrides: Overrides = None,
+    hydra: Annotated[
+        bool,
+        typer.Option(
+            "--hydra", help="Also print hydra.launcher (shown anyway when an override sets hydra)."
+        ),
+    ] = False,
 ) -> None:
-    """Print the composed config of COMMAND with the given overrides."""
-    from compo_offline.config import compose, to_yaml
+    """Print the composed config of COMMAND with the given overrides, and a sweep's launcher."""
+    from compo_offline.config import compose, launcher_yaml, to_yaml
 
-    typer.echo(to_yaml(compose(command, overrides or [])), nl=False)
+    overrides = overrides or []
+    typer.echo(to_yaml(compose(command, overrides)), nl=False)
+    if hydra or any(o.lstrip("+~").startswith(("hydra.", "hydra/")) for o in overrides):
+        typer.echo(launcher_yaml(command, overrides), nl=False)
 
 
 def main() -> None:

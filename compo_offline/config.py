@@ -306,7 +306,15 @@ def typed_config(command: str, raw: DictConfig) -> DictConfig:
     return cfg
 
 
-def _hydra_compose(command: str, overrides: list[str]) -> DictConfig:
+def launcher_yaml(command: str, overrides: Sequence[str] = ()) -> str:
+    """The composed `hydra.launcher` node as YAML (interpolations kept: they resolve per job)."""
+    if command not in COMMANDS:
+        raise ConfigError(f"no config for command {command!r}; valid: {', '.join(COMMANDS)}")
+    launcher = _hydra_compose(command, list(overrides), with_hydra=True).hydra.launcher
+    return OmegaConf.to_yaml(OmegaConf.create({"hydra": {"launcher": launcher}}), resolve=False)
+
+
+def _hydra_compose(command: str, overrides: list[str], *, with_hydra: bool = False) -> DictConfig:
     from hydra import compose as hydra_compose
     from hydra import initialize_config_dir
     from hydra.core.global_hydra import GlobalHydra
@@ -319,7 +327,9 @@ def _hydra_compose(command: str, overrides: list[str]) -> DictConfig:
         GlobalHydra.instance().clear()
     try:
         with initialize_config_dir(config_dir=str(conf_dir()), version_base="1.3"):
-            return hydra_compose(config_name=command, overrides=overrides)
+            return hydra_compose(
+                config_name=command, overrides=overrides, return_hydra_config=with_hydra
+            )
     except MissingConfigException as err:
         group = (err.missing_cfg_file or "").rpartition("/")[0]
         if group and err.options:
@@ -332,13 +342,15 @@ def _hydra_compose(command: str, overrides: list[str]) -> DictConfig:
         message = _one_line(str(err))
         unknown = re.match(r"Could not override '([^']+)'", message)
         if unknown:
-            raise _unknown_key(command, overrides, unknown[1]) from None
+            raise unknown_key(command, overrides, unknown[1]) from None
         raise ConfigError(f"bad override: {message}") from None
 
 
-def _unknown_key(command: str, overrides: list[str], dotted: str) -> ConfigError:
+def unknown_key(command: str, overrides: list[str], dotted: str) -> ConfigError:
     """Name the valid keys beside an unknown one (composes again without the bad override)."""
     rest = [o for o in overrides if o.partition("=")[0].lstrip("+~") != dotted]
+    if dotted.startswith(_LAUNCHER_NODE + "."):
+        return _unknown_launcher_key(command, rest, dotted)
     parent = dotted.rpartition(".")[0]
     try:
         base = _hydra_compose(command, rest)
@@ -351,6 +363,33 @@ def _unknown_key(command: str, overrides: list[str], dotted: str) -> ConfigError
     return ConfigError(
         f"unknown config key {dotted!r}{where}; valid: {', '.join(map(str, node.keys()))}"
     )
+
+
+_LAUNCHER_NODE: Final = "hydra.launcher"
+_LAUNCHER_GROUP: Final = "hydra/launcher"
+_ABSENT: Final = object()
+
+
+def _unknown_launcher_key(command: str, rest: list[str], dotted: str) -> ConfigError:
+    """Name the launchers that have a key the chosen launcher lacks (e.g. n_jobs: joblib)."""
+    from hydra import initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+
+    key = dotted.removeprefix(_LAUNCHER_NODE + ".")
+    chosen = [o.partition("=")[2] for o in rest if o.partition("=")[0] == _LAUNCHER_GROUP]
+    label = chosen[-1] if chosen else "basic (Hydra's default)"
+    if GlobalHydra.instance().is_initialized():
+        GlobalHydra.instance().clear()
+    with initialize_config_dir(config_dir=str(conf_dir()), version_base="1.3"):
+        options = GlobalHydra.instance().config_loader().get_group_options(_LAUNCHER_GROUP)
+    having = []
+    for option in options:  # a launcher's keys do not depend on the other overrides
+        with_option = [f"{_LAUNCHER_GROUP}={option}"]
+        node = _hydra_compose(command, with_option, with_hydra=True).hydra.launcher
+        if OmegaConf.select(node, key, default=_ABSENT) is not _ABSENT:
+            having.append(f"{_LAUNCHER_GROUP}={option}")
+    where = f"it is a key of {', '.join(having)}" if having else "no launcher has it"
+    return ConfigError(f"unknown config key {dotted!r}: launcher {label} has no {key}; {where}")
 
 
 def _one_line(message: str) -> str:

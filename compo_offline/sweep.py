@@ -15,6 +15,7 @@ from __future__ import annotations
 import functools
 import json
 import logging
+import re
 from dataclasses import dataclass
 from datetime import datetime
 from pathlib import Path
@@ -22,7 +23,7 @@ from typing import Any, Final
 
 from omegaconf import DictConfig
 
-from compo_offline.config import ConfigError, typed_config
+from compo_offline.config import ConfigError, typed_config, unknown_key
 from compo_offline.errors import UserError
 from compo_offline.io import atomic_write_text
 from compo_offline.resources import conf_dir
@@ -206,5 +207,8 @@ def run_sweep(command: str, overrides: list[str], *, resume: bool = False) -> Sw
                 result = _merge(sweep_dir)
         except (HydraException, OmegaConfBaseException) as err:
             message = str(err).partition("Config search path")[0]  # the rest lists folders
+            launcher_key = re.match(r"Could not override '(hydra\.launcher\.[^']+)'", message)
+            if launcher_key:  # name the launchers that have the key
+                raise unknown_key(command, overrides, launcher_key[1]) from None
             raise ConfigError(f"bad sweep: {' '.join(message.split())}") from None
     return result

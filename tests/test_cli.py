@@ -88,6 +88,8 @@ def test_split_layout_published_writes_the_papers_folder_names(
         (["eval", "a", "b"], "one RUN_DIR at most, got a, b"),
         (["eval", "eval.episodes=0"], "eval.episodes must be >= 1, got 0"),
         (["config", "fit"], "no config for command 'fit'"),
+        (["config", "train", "hydra.launcher.n_jobs=2"], "unknown config key 'hydra.launcher.n_jobs': launcher basic (Hydra's default) has no n_jobs; it is a key of hydra/launcher=joblib, hydra/launcher=local"),
+        (["train", "-m", "seed=0,1", "hydra/launcher=slurm", "hydra.launcher.n_jobs=2"], "unknown config key 'hydra.launcher.n_jobs': launcher slurm has no n_jobs; it is a key of hydra/launcher=joblib, hydra/launcher=local"),
         (["train", "split=published:holdout/Jaco/0"], "split=published:holdout/Jaco/0: not a published list; valid: published:default/<k>, published:compositional/<k>, published:holdout/<Element>/<k> (k 0-9, Element Hollowbox, IIWA, ObjectWall, PickPlace)"),
         (["train", "split=published:default/10"], "split=published:default/10: not a published list"),
         (["split", "layout=paper"], "layout='paper'; valid: canonical, published"),
@@ -135,6 +137,19 @@ def test_config_prints_the_composed_config(runner: CliRunner) -> None:
     result = runner.invoke(app, ["config", "train", "algo=iql", "seed=5"])
     assert result.exit_code == 0, result.output
     assert "kind: iql" in result.output and "split_seed: 5" in result.output
+
+
+def test_config_prints_the_launcher_a_sweep_would_use(runner: CliRunner) -> None:
+    args = ["config", "train", "hydra/launcher=slurm", "hydra.launcher.partition=gpu"]
+    result = runner.invoke(app, args)
+    assert result.exit_code == 0, result.output
+    launcher = result.output.partition("\nhydra:\n  launcher:\n")[2]
+    for line in ("partition: gpu", "cpus_per_task: 8", "mem_gb: 32", "timeout_min: 720"):
+        assert f"\n    {line}\n" in f"\n{launcher}", line
+    assert "SlurmLauncher" in launcher
+    shown = runner.invoke(app, ["config", "train", "--hydra"])
+    assert "BasicLauncher" in shown.output.partition("\nhydra:\n  launcher:\n")[2]
+    assert "hydra:" not in runner.invoke(app, ["config", "train"]).output
 
 
 def test_shorthands_equal_overrides(runner: CliRunner) -> None:
