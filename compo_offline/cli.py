@@ -18,7 +18,7 @@ app = typer.Typer(
     name="compo",
     help="Offline compositional RL on the 256 CompoSuite tasks.",
     no_args_is_help=True,
-    add_completion=False,
+    add_completion=True,  # compo --install-completion / --show-completion (bash, zsh, fish)
     pretty_exceptions_enable=False,
     context_settings={"help_option_names": ["-h", "--help"]},
 )

@@ -26,6 +26,16 @@ def test_help_lists_every_command(runner: CliRunner) -> None:
         assert command in result.output
 
 
+def test_shell_completion(runner: CliRunner) -> None:
+    shown = runner.invoke(app, ["--show-completion", "bash"], prog_name="compo")
+    assert shown.exit_code == 0, shown.output
+    assert "complete -o default -F _compo_completion compo" in shown.output
+    env = {"_COMPO_COMPLETE": "complete_bash", "COMP_WORDS": "compo tr", "COMP_CWORD": "1"}
+    completed = runner.invoke(app, [], prog_name="compo", env=env)
+    assert completed.output == "train\n"
+    assert "--install-completion" in runner.invoke(app, ["--help"]).output
+
+
 def test_split_writes_one_selected_file(runner: CliRunner, tmp_path: Path) -> None:
     result = runner.invoke(
         app, ["split", "sampling=restricted", "element=IIWA", "seed=3", f"out={tmp_path}"]
