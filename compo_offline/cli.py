@@ -370,9 +370,13 @@ def data_export(
     ] = None,
 ) -> None:
     """Export tasks of a dataset as a Minari dataset or a D4RL-style .npz with next_observations."""
+    import sys
+
     from compo_offline.data.export import run_data_export
 
-    written = run_data_export(root, dataset, parse_task_selection(selection), fmt, out)
+    tasks = parse_task_selection(selection)
+    # the loading bar on a terminal only: stdout is the written path, for scripts
+    written = run_data_export(root, dataset, tasks, fmt, out, progress=sys.stderr.isatty())
     typer.echo(str(written))
 
 

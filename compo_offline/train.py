@@ -422,6 +422,7 @@ def _train(
         expert_dataset=expert_dataset,
         obs_dtype=opts.obs_dtype,
         cache_dir=opts.cache_dir,
+        progress=progress,
     )
     if replay.observations.shape[1] != OBS_DIM:
         raise TrainingError(

@@ -137,6 +137,7 @@ def test_cli_train(data_root: Path, split_file: Path, tmp_path: Path) -> None:
     result = CliRunner().invoke(app, args)
     assert result.exit_code == 0, result.output
     assert "custom-three/bc/seed_0" in result.output
+    assert "row/s, task 2/2]" in result.stderr  # the loading bar, before the updates' bar
     again = CliRunner().invoke(app, args)
     assert again.exit_code == 2 and "pass --resume" in again.output
 

@@ -51,8 +51,13 @@ def run_data_export(
     tasks: Sequence[Task | str] | None,
     fmt: str,
     out: str | os.PathLike[str],
+    *,
+    progress: bool = True,
 ) -> Path:
-    """Export `tasks` (default: every task found) of `dataset` under `root`; return the output."""
+    """Export `tasks` (default: every task found) of `dataset` under `root`; return the output.
+
+    `progress` shows a bar while the tasks load (tasks, rows/s) on stderr.
+    """
     if fmt not in FORMATS:
         raise DatasetError(f"unknown format {fmt!r}; valid: {', '.join(FORMATS)}")
     name = canonical_dataset(dataset)
@@ -60,14 +65,17 @@ def run_data_export(
         tasks = [f.task for f in select(discover(root), name) if f.task is not None]
         if not tasks:
             raise DatasetError(f"no {name} data under {root}")
-    replay = load_tasks(root, name, tasks)
+    dataset_id = f"{MINARI_NAMESPACE}/{name}-v0"
+    if fmt == "minari":
+        _minari_target(Path(out), dataset_id)  # refuse before minutes of loading
+    replay = load_tasks(root, name, tasks, progress=progress)
     # HDF5 (Minari) may crash on a full disk rather than raise: check first (uncompressed bound)
     needed = replay.data_nbytes + (replay.observations.nbytes if fmt == "npz" else 0)
     check_free_space(out, needed, f"the {fmt} export of {replay.rows:,} rows")
     with write_errors_reported(out):
         if fmt == "npz":
             return export_npz(replay, Path(out))
-        return export_minari(replay, Path(out), f"{MINARI_NAMESPACE}/{name}-v0")
+        return export_minari(replay, Path(out), dataset_id)
 
 
 def truncated_ends(replay: Replay, rows: np.ndarray) -> np.ndarray:
@@ -164,6 +172,14 @@ def _minari_root(path: Path) -> Iterator[None]:
             os.environ["MINARI_DATASETS_PATH"] = before
 
 
+def _minari_target(out: Path, dataset_id: str) -> Path:
+    """Where `dataset_id` goes below `out`; an existing dataset there is an error."""
+    target = out.absolute() / dataset_id
+    if target.exists():
+        raise DatasetError(f"{target} exists; remove it or export to another --out")
+    return target
+
+
 def export_minari(replay: Replay, out: Path, dataset_id: str) -> Path:
     """Write `replay` as the Minari dataset `dataset_id` below the datasets root `out`."""
     import gymnasium as gym
@@ -171,9 +187,7 @@ def export_minari(replay: Replay, out: Path, dataset_id: str) -> Path:
 
     # Minari 0.5.3 sizes a dataset from a relative root wrongly (a doubled path): use absolute.
     out = out.absolute()
-    target = out / dataset_id
-    if target.exists():
-        raise DatasetError(f"{target} exists; remove it or export to another --out")
+    target = _minari_target(out, dataset_id)
     partial = out / f".export-{os.getpid()}.partial"
     make_folder(out, "the Minari datasets folder")
     shutil.rmtree(partial, ignore_errors=True)

@@ -224,30 +224,38 @@ class _FileSink(_Sink):
             file.close()
 
 
-def _fill(sources: Sequence[Source], sink: _Sink) -> None:
-    offset = 0
-    for t, source in enumerate(sources):
-        with TaskFile(source.path) as file:
-            checks, flags = _read_flags(file, source)
-            for key in _BLOCK_KEYS:
-                for part in file.ranges(key):
-                    out = sink.claim(key, part.stop - part.start)
-                    file.read(key, part, out)
-                    checks.values(key, part.start, out)
-                    sink.commit(key)
-            rewards = np.empty(file.rows, np.float32)
-            file.read("rewards", slice(0, file.rows), rewards)
-            checks.values("rewards", 0, rewards)
-            checks.raise_errors()
-        sink.put("rewards", rewards)
-        sink.put("terminals", flags.terminals)
-        sink.put("timeouts", flags.timeouts)
-        sink.put("successes", success_flags(rewards, flags.successes))
-        sink.put("task_index", np.full(file.rows, t, dtype=np.uint8))
-        rows = np.flatnonzero(valid_mask(flags.terminals, flags.ends))
-        rows += offset
-        sink.put("valid", rows)
-        offset += file.rows
+def _fill(sources: Sequence[Source], sink: _Sink, rows: np.ndarray, progress: bool) -> None:
+    """Read every source into `sink`, in order; `progress` shows tasks done and rows/s."""
+    from tqdm import tqdm
+
+    bar = tqdm(total=int(rows.sum()), unit="row", unit_scale=True, desc="loading",
+               disable=not progress, dynamic_ncols=True)  # fmt: skip
+    with bar:
+        offset = 0
+        for t, source in enumerate(sources):
+            bar.set_postfix_str(f"task {t + 1}/{len(sources)}")
+            with TaskFile(source.path) as file:
+                checks, flags = _read_flags(file, source)
+                for key in _BLOCK_KEYS:
+                    for part in file.ranges(key):
+                        out = sink.claim(key, part.stop - part.start)
+                        file.read(key, part, out)
+                        checks.values(key, part.start, out)
+                        sink.commit(key)
+                rewards = np.empty(file.rows, np.float32)
+                file.read("rewards", slice(0, file.rows), rewards)
+                checks.values("rewards", 0, rewards)
+                checks.raise_errors()
+            sink.put("rewards", rewards)
+            sink.put("terminals", flags.terminals)
+            sink.put("timeouts", flags.timeouts)
+            sink.put("successes", success_flags(rewards, flags.successes))
+            sink.put("task_index", np.full(file.rows, t, dtype=np.uint8))
+            valid = np.flatnonzero(valid_mask(flags.terminals, flags.ends))
+            valid += offset
+            sink.put("valid", valid)
+            offset += file.rows
+            bar.update(file.rows)
 
 
 def load_tasks(
@@ -259,24 +267,25 @@ def load_tasks(
     expert_dataset: str = "expert",
     obs_dtype: str = "float32",
     cache_dir: str | os.PathLike[str] | None = None,
+    progress: bool = False,
 ) -> Replay:
     """Load `tasks` of `dataset` under `root` into one Replay.
 
     Tasks in `expert_tasks` (the compositional mix: a split's `expert` list) are read from
     `expert_dataset` instead. `obs_dtype="float16"` halves the observations' memory. With
     `cache_dir`, the selection is converted once into uncompressed `.npy` files there and
-    memory-mapped, for data larger than RAM.
+    memory-mapped, for data larger than RAM. `progress` shows a bar (tasks, rows/s) on stderr.
     """
     if obs_dtype not in OBS_DTYPES:
         raise DatasetError(f"obs_dtype {obs_dtype!r}; valid: {', '.join(OBS_DTYPES)}")
     sources = sources_for(root, dataset, tasks, expert_tasks, expert_dataset)
     if cache_dir is not None:
-        return _cached(sources, Path(cache_dir), obs_dtype)
+        return _cached(sources, Path(cache_dir), obs_dtype, progress)
     rows, valid = _scan(sources)
     shapes = _layout(int(rows.sum()), int(valid.sum()), obs_dtype)
     _check_memory(shapes)
     sink = _MemorySink(shapes)
-    _fill(sources, sink)
+    _fill(sources, sink, rows, progress)
     return _replay(sink.arrays, sources, rows, valid)
 
 
@@ -331,18 +340,18 @@ def _cache_key(sources: Sequence[Source], obs_dtype: str) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:20]
 
 
-def _cached(sources: Sequence[Source], cache_dir: Path, obs_dtype: str) -> Replay:
+def _cached(sources: Sequence[Source], cache_dir: Path, obs_dtype: str, progress: bool) -> Replay:
     make_folder(cache_dir, "the cache folder (cache_dir)")
     folder = cache_dir / _cache_key(sources, obs_dtype)
     if not (folder / MANIFEST).is_file():
-        _build_cache(sources, folder, obs_dtype)
+        _build_cache(sources, folder, obs_dtype, progress)
     manifest = json.loads((folder / MANIFEST).read_text())
     keys = (*STORED_KEYS, *_INDEX_KEYS)
     arrays = {key: np.load(folder / f"{key}.npy", mmap_mode="r") for key in keys}
     return _replay(arrays, sources, np.asarray(manifest["rows"]), np.asarray(manifest["valid"]))
 
 
-def _build_cache(sources: Sequence[Source], folder: Path, obs_dtype: str) -> None:
+def _build_cache(sources: Sequence[Source], folder: Path, obs_dtype: str, progress: bool) -> None:
     rows, valid = _scan(sources)
     shapes = _layout(int(rows.sum()), int(valid.sum()), obs_dtype)
     folder.parent.mkdir(parents=True, exist_ok=True)
@@ -358,7 +367,7 @@ def _build_cache(sources: Sequence[Source], folder: Path, obs_dtype: str) -> Non
     try:
         sink = _FileSink(partial, shapes)
         try:
-            _fill(sources, sink)
+            _fill(sources, sink, rows, progress)
             sink.finish()
         finally:
             sink.close()

@@ -77,7 +77,7 @@ def test_npz_holds_the_valid_transitions(root: Path, runner: CliRunner) -> None:
     ]
     result = runner.invoke(app, [*args, f"tasks=[{TASKS[1]}, {TASKS[0]}]"])
     assert result.exit_code == 0, result.output
-    assert result.output == f"{out}\n" and os.listdir(out.parent) == ["expert.npz"]
+    assert result.stdout == f"{out}\n" and os.listdir(out.parent) == ["expert.npz"]
     replay = load_tasks(root, "expert", [TASKS[1], TASKS[0]])
     rows = replay.valid
     with np.load(out) as data:
@@ -101,6 +101,15 @@ def test_npz_holds_the_valid_transitions(root: Path, runner: CliRunner) -> None:
         assert data["observations"].dtype == np.float32 and data["terminals"].dtype == np.bool_
 
 
+def test_export_shows_a_loading_bar(root: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from compo_offline.data.export import run_data_export
+
+    run_data_export(root, "expert", None, "npz", root / "a.npz")
+    assert "row/s, task 2/2]" in capsys.readouterr().err
+    run_data_export(root, "expert", None, "npz", root / "b.npz", progress=False)
+    assert capsys.readouterr().err == ""
+
+
 def test_minari_export_loads_offline(
     root: Path, runner: CliRunner, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -119,7 +128,7 @@ def test_minari_export_loads_offline(
     ]
     result = runner.invoke(app, args)
     assert result.exit_code == 0, result.output
-    assert result.output == f"{out / 'composuite' / 'expert-v0'}\n"
+    assert result.stdout == f"{out / 'composuite' / 'expert-v0'}\n"
     assert os.environ["MINARI_DATASETS_PATH"] == str(tmp_path / "elsewhere")  # restored
     assert sorted(os.listdir(out)) == ["composuite"]
 
@@ -173,7 +182,7 @@ def test_minari_export_to_a_relative_out_from_another_folder(
     result = runner.invoke(app, [*args, "--out", "minari/"])
     assert result.exit_code == 0, result.output
     written = work / "minari" / "composuite" / "expert-v0"
-    assert result.output == f"{written}\n" and (written / "data").is_dir()
+    assert result.stdout == f"{written}\n" and (written / "data").is_dir()
 
     import minari
 

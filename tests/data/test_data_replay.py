@@ -46,6 +46,20 @@ def test_tasks_are_concatenated_in_order_with_a_task_index(root: Path) -> None:
     assert replay.observations.flags.c_contiguous
 
 
+@pytest.mark.parametrize("cache", [False, True])
+def test_progress_shows_tasks_and_rows_per_second(
+    root: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str], cache: bool
+) -> None:
+    cache_dir = tmp_path / "cache" if cache else None
+    replay = load_tasks(root, "expert", TASKS, cache_dir=cache_dir, progress=True)
+    err = capsys.readouterr().err
+    final = err.replace("\r", "\n").strip().splitlines()[-1]
+    assert final.startswith("loading: 100%") and "row/s" in final and "task 3/3" in final
+    assert f"{replay.rows}/{replay.rows}" in final
+    load_tasks(root, "expert", TASKS)
+    assert capsys.readouterr().err == ""
+
+
 def test_valid_rows_leave_out_truncated_episode_ends_only(root: Path) -> None:
     replay = load_tasks(root, "expert", TASKS)
     truncated_end = replay.timeouts  # cleared where terminal: exactly the truncated last rows
