@@ -1,6 +1,6 @@
 # compo-offline: every target installs into .venv/ first (once; a stamp file remembers).
 .DEFAULT_GOAL := help
-.PHONY: help install test test-all lint format bench demo splits clean
+.PHONY: help install test test-all test-slurm lint format bench demo splits clean
 
 PYTHON ?= python3
 VENV ?= .venv
@@ -26,8 +26,13 @@ install: $(STAMP) ## Create .venv/ and install the project with its dev extras
 test: $(STAMP) ## Run the default test suite (slow tests excluded)
 	$(BIN)/python -m pytest
 
-test-all: $(STAMP) ## Run every test, slow ones included
-	$(BIN)/python -m pytest -m ""
+test-all: $(STAMP) ## Run every test, slow ones included (not the Slurm ones)
+	$(BIN)/python -m pytest -m "not slurm"
+
+test-slurm: $(STAMP) ## Run sweeps on a one-node Slurm started here (apt-installs slurm-wlm, munge)
+	command -v slurmctld >/dev/null && command -v munged >/dev/null || \
+		(apt-get update && apt-get install -y slurm-wlm munge)
+	$(BIN)/python -m pytest -m slurm
 
 lint: $(STAMP) ## ruff lint and format check, mypy
 	$(BIN)/ruff check .

@@ -8,14 +8,27 @@ run function and records itself in `<sweep dir>/jobs/<num>.json`: a failed job i
 returns, so the other jobs go on. The sweep folder is
 `<paths.runs>/sweeps/<command>/<timestamp>/` (Hydra's per-job folders, `.submitit/`), and
 `index.jsonl` there merges the job records, one line per job, once the launcher returns.
+
+On Slurm (`hydra/launcher=slurm` or `submitit_slurm`) the sweep also watches its jobs: a job still
+PENDING after `COMPO_PENDING_NOTICE_S` seconds (default 120) is named once with Slurm's reason (a
+job asking more CPUs or memory than any node has waits forever), Ctrl-C cancels the submitted
+jobs, and a cluster without accounting (where every `sacct` poll of submitit fails) is said once;
+job states then come from the jobs' result files.
 """
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import json
 import logging
+import os
 import re
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 from datetime import datetime
 from pathlib import Path
@@ -167,6 +180,112 @@ def _check_jobs(command: str, hydra: Any, master: DictConfig) -> None:
             raise ConfigError(f"job {number} ({own}): {err}") from None
 
 
+# --- Slurm -------------------------------------------------------------------------------------
+
+PENDING_NOTICE_ENV: Final = "COMPO_PENDING_NOTICE_S"
+_PENDING_NOTICE_S: Final = 120.0
+_SQUEUE_POLL_S: Final = 5.0
+
+
+def pending_notices(
+    squeue: str, pending_since: dict[str, float], now: float, after_s: float
+) -> list[str]:
+    """Lines for jobs PENDING longer than `after_s`, from `squeue -h -o %i|%T|%r` output.
+
+    `pending_since` maps each job id to when it was first seen pending (updated in place); a job
+    is named once, the first time it is past `after_s`.
+    """
+    lines = []
+    for row in squeue.splitlines():
+        job, _, rest = row.strip().partition("|")
+        state, _, reason = rest.partition("|")
+        if state != "PENDING":
+            pending_since.pop(job, None)
+            continue
+        since = pending_since.setdefault(job, now)
+        if since >= 0 and now - since >= after_s:
+            pending_since[job] = -1.0  # named: not again
+            lines.append(
+                f"Slurm job {job} is still PENDING after {now - since:.0f} s, reason: {reason}. "
+                "If no node has the CPUs, memory or GPUs it asks for, it waits forever: lower "
+                "hydra.launcher.cpus_per_task / mem_gb / gpus_per_node or pick another "
+                "hydra.launcher.partition (compo config <command> hydra/launcher=slurm shows them)"
+            )
+    return lines
+
+
+def _warn(message: str) -> None:
+    # stderr directly: Hydra's multirun points the root logger at stdout once it starts
+    print(f"warning: {message}", file=sys.stderr, flush=True)
+
+
+def _slurm_watcher_class() -> type:
+    """submitit's Slurm watcher, told once that sacct fails instead of trying it every poll."""
+    from submitit.slurm.slurm import SlurmInfoWatcher
+
+    class SweepWatcher(SlurmInfoWatcher):
+        def __init__(self, delay_s: int) -> None:
+            super().__init__(delay_s=delay_s)
+            self.submitted: list[str] = []
+            probe = subprocess.run(
+                ["sacct", "-n", "-X", "-j", "1"], capture_output=True, text=True, check=False
+            )
+            self.accounting = probe.returncode == 0
+            if not self.accounting:
+                reason = (probe.stderr.strip().splitlines() or ["no message"])[0]
+                _warn(f"sacct fails ({reason}): job states come from the jobs' files")
+
+        def register_job(self, job_id: str) -> None:
+            super().register_job(job_id)
+            self.submitted.append(job_id)
+
+        def _make_command(self) -> list[str] | None:
+            return super()._make_command() if self.accounting else None
+
+    return SweepWatcher
+
+
+@contextlib.contextmanager
+def _watch_slurm() -> Iterator[None]:
+    """Watch the jobs a Slurm sweep submits: pending notices, cancel on Ctrl-C, quiet sacct."""
+    from submitit.core.utils import FailedJobError
+    from submitit.slurm.slurm import SlurmJob
+
+    after_s = float(os.environ.get(PENDING_NOTICE_ENV, _PENDING_NOTICE_S))
+    before = SlurmJob.watcher
+    watcher = _slurm_watcher_class()(delay_s=before._delay_s)
+    SlurmJob.watcher = watcher
+    stop = threading.Event()
+
+    def pending() -> None:
+        since: dict[str, float] = {}
+        while not stop.wait(min(_SQUEUE_POLL_S, after_s)):
+            if not watcher.submitted:
+                continue
+            ids = ",".join(watcher.submitted)
+            queue = subprocess.run(["squeue", "-h", "-o", "%i|%T|%r", "-j", ids],
+                                   capture_output=True, text=True, check=False)  # fmt: skip
+            for line in pending_notices(queue.stdout, since, time.monotonic(), after_s):
+                _warn(line)
+
+    thread = threading.Thread(target=pending, name="slurm-pending", daemon=True)
+    thread.start()
+    try:
+        yield
+    except FailedJobError as err:  # sbatch refused, e.g. more memory than any node has
+        lines = [line for line in str(err).splitlines() if line.strip()]
+        raise UserError(f"Slurm refused the jobs: {'; '.join(lines)}") from None
+    except KeyboardInterrupt:
+        if watcher.submitted:
+            subprocess.run(["scancel", *watcher.submitted], check=False)
+            _warn(f"cancelled Slurm jobs {' '.join(watcher.submitted)}")
+        raise
+    finally:
+        stop.set()
+        thread.join()
+        SlurmJob.watcher = before
+
+
 def run_sweep(command: str, overrides: list[str], *, resume: bool = False) -> SweepResult:
     """Run the sweep of `command` the overrides describe; see the module docstring."""
     from hydra import initialize_config_dir
@@ -201,8 +320,10 @@ def run_sweep(command: str, overrides: list[str], *, resume: bool = False) -> Sw
             _check_jobs(command, hydra, master)
             if sweep_dir.exists():  # another sweep of this command started in the same second
                 raise ConfigError(f"sweep folder {sweep_dir} exists already; start again")
+            on_slurm = "SlurmLauncher" in str(master.hydra.launcher.get("_target_"))
             try:  # a job whose config Hydra cannot build fails the launch: merge what ran
-                hydra.multirun(config_name=command, task_function=task, overrides=args)
+                with _watch_slurm() if on_slurm else contextlib.nullcontext():
+                    hydra.multirun(config_name=command, task_function=task, overrides=args)
             finally:
                 result = _merge(sweep_dir)
         except (HydraException, OmegaConfBaseException) as err:
