@@ -214,9 +214,28 @@ def pending_notices(
     return lines
 
 
+def _pending_notice_s() -> float:
+    value = os.environ.get(PENDING_NOTICE_ENV, str(_PENDING_NOTICE_S))
+    try:
+        seconds = float(value)
+    except ValueError:
+        seconds = -1.0
+    if not seconds > 0:
+        raise UserError(f"{PENDING_NOTICE_ENV}={value!r}: give a number of seconds > 0")
+    return seconds
+
+
 def _warn(message: str) -> None:
     # stderr directly: Hydra's multirun points the root logger at stdout once it starts
     print(f"warning: {message}", file=sys.stderr, flush=True)
+
+
+def _slurm_command(*args: str) -> subprocess.CompletedProcess[str]:
+    """Run a Slurm client quietly; a missing one is a failed call, not a crash."""
+    try:
+        return subprocess.run(args, capture_output=True, text=True, check=False)
+    except OSError as err:
+        return subprocess.CompletedProcess(args, 127, "", f"{args[0]}: {err.strerror}")
 
 
 def _slurm_watcher_class() -> type:
@@ -227,9 +246,7 @@ def _slurm_watcher_class() -> type:
         def __init__(self, delay_s: int) -> None:
             super().__init__(delay_s=delay_s)
             self.submitted: list[str] = []
-            probe = subprocess.run(
-                ["sacct", "-n", "-X", "-j", "1"], capture_output=True, text=True, check=False
-            )
+            probe = _slurm_command("sacct", "-n", "-X", "-j", "1")
             self.accounting = probe.returncode == 0
             if not self.accounting:
                 reason = (probe.stderr.strip().splitlines() or ["no message"])[0]
@@ -251,7 +268,7 @@ def _watch_slurm() -> Iterator[None]:
     from submitit.core.utils import FailedJobError
     from submitit.slurm.slurm import SlurmJob
 
-    after_s = float(os.environ.get(PENDING_NOTICE_ENV, _PENDING_NOTICE_S))
+    after_s = _pending_notice_s()
     before = SlurmJob.watcher
     watcher = _slurm_watcher_class()(delay_s=before._delay_s)
     SlurmJob.watcher = watcher
@@ -262,9 +279,9 @@ def _watch_slurm() -> Iterator[None]:
         while not stop.wait(min(_SQUEUE_POLL_S, after_s)):
             if not watcher.submitted:
                 continue
-            ids = ",".join(watcher.submitted)
-            queue = subprocess.run(["squeue", "-h", "-o", "%i|%T|%r", "-j", ids],
-                                   capture_output=True, text=True, check=False)  # fmt: skip
+            queue = _slurm_command(
+                "squeue", "-h", "-o", "%i|%T|%r", "-j", ",".join(watcher.submitted)
+            )
             for line in pending_notices(queue.stdout, since, time.monotonic(), after_s):
                 _warn(line)
 
@@ -277,8 +294,9 @@ def _watch_slurm() -> Iterator[None]:
         raise UserError(f"Slurm refused the jobs: {'; '.join(lines)}") from None
     except KeyboardInterrupt:
         if watcher.submitted:
-            subprocess.run(["scancel", *watcher.submitted], check=False)
-            _warn(f"cancelled Slurm jobs {' '.join(watcher.submitted)}")
+            cancel = _slurm_command("scancel", *watcher.submitted)
+            done = "cancelled" if cancel.returncode == 0 else f"could not cancel ({cancel.stderr})"
+            _warn(f"{done} Slurm jobs {' '.join(watcher.submitted)}")
         raise
     finally:
         stop.set()

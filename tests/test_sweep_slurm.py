@@ -17,7 +17,8 @@ from pathlib import Path
 
 import pytest
 
-from compo_offline.sweep import _slurm_watcher_class, pending_notices
+from compo_offline.errors import UserError
+from compo_offline.sweep import _pending_notice_s, _slurm_watcher_class, pending_notices
 from tests.data.synthetic_data import RUN_TASKS
 
 REPO = Path(__file__).resolve().parent.parent
@@ -62,6 +63,21 @@ def test_without_accounting_sacct_is_reported_once_and_not_polled(
     )
     assert calls.read_text() == "x\n"  # the probe only
     assert watcher.submitted == ["12_0"] and watcher.get_state("12_0") == "UNKNOWN"
+
+
+def test_without_sacct_at_all_the_watcher_says_so(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capfd: pytest.CaptureFixture[str]
+) -> None:
+    monkeypatch.setenv("PATH", str(tmp_path))  # no Slurm clients
+    _slurm_watcher_class()(delay_s=600).update()
+    assert capfd.readouterr().err.startswith("warning: sacct fails (sacct: No such file")
+
+
+@pytest.mark.parametrize("value", ["soon", "0", "-5"])
+def test_a_bad_pending_threshold_is_one_line(monkeypatch: pytest.MonkeyPatch, value: str) -> None:
+    monkeypatch.setenv("COMPO_PENDING_NOTICE_S", value)
+    with pytest.raises(UserError, match=f"COMPO_PENDING_NOTICE_S='{value}': give a number"):
+        _pending_notice_s()
 
 
 # --- a real one-node Slurm ----------------------------------------------------------------------
