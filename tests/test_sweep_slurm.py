@@ -168,16 +168,19 @@ def test_a_job_that_cannot_start_is_named_and_ctrl_c_cancels_it(
     sweep = subprocess.Popen(args, cwd=tmp_path, env=env, stdout=subprocess.PIPE,
                              stderr=subprocess.PIPE, text=True)  # fmt: skip
     assert sweep.stderr is not None
-    seen = []
-    deadline = time.monotonic() + 120
-    while time.monotonic() < deadline:
-        line = sweep.stderr.readline()
-        seen.append(line)
-        if "is still PENDING" in line or not line:
-            break
-    assert "is still PENDING after" in seen[-1] and "reason: " in seen[-1], "".join(seen)
-    sweep.send_signal(signal.SIGINT)
-    rest = sweep.communicate(timeout=60)[1]
+    try:
+        seen = []
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:
+            line = sweep.stderr.readline()
+            seen.append(line)
+            if "is still PENDING" in line or not line:
+                break
+        assert "is still PENDING after" in seen[-1] and "reason: " in seen[-1], "".join(seen)
+        sweep.send_signal(signal.SIGINT)
+        rest = sweep.communicate(timeout=60)[1]
+    finally:
+        sweep.kill()  # no-op once it ended; a failed assertion must not leave it polling
     assert "cancelled Slurm jobs" in rest, rest
     queue = subprocess.run(["squeue", "-h"], env=slurm, capture_output=True, text=True, check=True)
     assert queue.stdout.strip() == ""
