@@ -1,23 +1,37 @@
 """A scripted expert for the 256 tasks: reactive waypoints, damped-least-squares joint deltas.
 
-The controller is composed from the task's elements: the object gives the grasp point, the
-obstacle a route, the objective the finish. It keeps no state between steps: the phase (reach,
-close, carry, finish) is decided from the observation alone, so an env that the pool resets in
-the same step needs nothing reset here, and a grasp that slips is simply tried again.
+The controller is composed from the task's elements (`task_script`):
+- object → grasp (`GRASPS`): Box between the fingers from above; Hollowbox from inside (the
+  closed fingers go into the cup and open against its walls); Dumbbell's bar from the robot's
+  side, the hand tilted 58° so the fingers pass under the top disc; Plate: the rim pinched with
+  the hand tilted, which touches but does not lift it (see `GRASPS`: no Plate task is solved);
+- obstacle → route: over ObjectWall and ObjectDoor (the door's posts have no lintel) at a
+  clearance height while the hand is on the robot's side of them; around the GoalWall's free
+  end rather than over it, which Push (lifting ends its episode) and Shelf need;
+- objective → finish: PickPlace lowers the object into table 2 and holds it there; Trashcan
+  opens over the can (the Hollowbox, which does not come off the fingers, is lowered into it);
+  Shelf carries the object at the opening's height, the hand tilted 60° towards the shelf so
+  its wrist passes under the top block; Push carries it 1 cm over the table to the marker.
 
-What it reads beyond the observation (object pose, grip-site position, finger positions and
-finger velocities, and the arm's joint angles as atan2(sin, cos) of the proprio block):
+It keeps no state between steps: the phase (reach, close, carry, finish) is decided from the
+observation alone, so an env that the pool resets in the same step needs nothing reset here,
+and a grasp that slips is simply tried again. The only state is the noise generator.
+
+What it reads: from the observation, the object's position and orientation, the grip site's
+position, the finger positions (`robot0_gripper_qpos`) and the left finger's velocity, and the
+arm's joint angles as atan2(sin, cos) of the proprio block. Beyond it:
 - the task of each env, named at construction, for the fixed positions of the obstacle, goal
   and fixtures (`compo_offline.envs.models`);
 - for the Jacobian, a kinematic copy of each robot: the compiled model of the robot's
   `<robot>_Box_None_PickPlace` task, built once per robot and process. Its arm joints are set
-  from the observation, then `mj_kinematics`, `mj_comPos` and `mj_jacSite` give the Jacobian
-  of the grip site, which only the arm's kinematics decide. No env's model or data is read.
+  from the observation, then `mj_kinematics`, `mj_comPos` and `mj_jacSite` give the grip site's
+  Jacobian and rotation, which only the arm's kinematics decide. No env's model or data is read.
 
-Actions: the site motion towards the phase's target (a position, and the gripper pointing down
-with its fingers closing along world y) is turned into joint deltas by damped least squares,
-then into actions `dq / 0.05` (the env's rad per unit action), scaled down together so that none
-exceeds 1; the gripper entry is +1 to close and −1 to open.
+Actions: the site motion towards the phase's target (a position, and the hand's rotation: down,
+fingers closing along world y, turned by the grasp's or the carry's tilt) is turned into joint
+deltas by damped least squares on the 6×7 Jacobian, then into actions `dq / 0.05` (the env's
+rad per unit action), scaled down together so that none exceeds 1; the gripper entry is +1 to
+close and −1 to open.
 """
 
 from __future__ import annotations
@@ -57,6 +71,7 @@ DOWN: Final = np.array([0.0, 0.0, -1.0])
 POSITION_GAIN: Final = 4.0  # asked-for site motion per metre of position error
 ROTATION_GAIN: Final = 0.5  # asked-for rotation per radian of orientation error
 DAMPING: Final = 0.05  # damped least squares λ
+_DAMPING_6: Final = DAMPING**2 * np.eye(6)
 PLATE_TILT: Final = math.radians(60)  # about x
 DUMBBELL_TILT: Final = math.radians(58)  # about y: the fingers clear the top disc from 54°
 SHELF_PITCH: Final = math.radians(60)  # the hand towards the shelf, about x
@@ -93,7 +108,7 @@ class TaskScript:
     wall_detour_x: float | None  # GoalWall: pass the wall with the object origin at this x
     over_z: float | None  # ObjectWall, ObjectDoor: the grip site's height for reaching over it
 
-    def done(self, obj: np.ndarray, site: np.ndarray) -> bool:
+    def done(self, obj: np.ndarray) -> bool:
         """Whether the object is where the objective wants it (the env then pays reward 1)."""
         x, y, z = obj
         objective = self.task.objective
@@ -205,7 +220,10 @@ def task_script(task: Task) -> TaskScript:
 
 @cache
 def _kinematics(robot: str) -> tuple[Any, Any, npt.NDArray[np.int64], npt.NDArray[np.int64], int]:
-    """(model, data, arm qpos addresses, arm dof addresses, grip site id) of a copy of `robot`."""
+    """(model, data, arm qpos addresses, arm dof addresses, grip site id) of a copy of `robot`.
+
+    Built once per robot and process; `site_jacobian` reuses its data (not thread-safe).
+    """
     import mujoco
 
     from compo_offline.envs.models import compile_task
@@ -226,21 +244,18 @@ def site_jacobian(robot: str, joint_angles: npt.ArrayLike) -> tuple[np.ndarray, 
     data.qpos[qpos] = joint_angles
     mujoco.mj_kinematics(model, data)
     mujoco.mj_comPos(model, data)
-    jacp, jacr = np.zeros((3, model.nv)), np.zeros((3, model.nv))
-    mujoco.mj_jacSite(model, data, jacp, jacr, site)
-    jac = np.vstack([jacp[:, dofs], jacr[:, dofs]])
-    return jac, data.site_xmat[site].reshape(3, 3).copy()
+    jac = np.zeros((6, model.nv))
+    mujoco.mj_jacSite(model, data, jac[:3], jac[3:], site)
+    return jac[:, dofs], data.site_xmat[site].reshape(3, 3).copy()
 
 
 def _quat_matrix(xyzw: np.ndarray) -> np.ndarray:
-    x, y, z, w = xyzw / np.linalg.norm(xyzw)
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-        ]
-    )
+    import mujoco
+
+    matrix = np.empty(9)
+    quat = np.array([xyzw[3], xyzw[0], xyzw[1], xyzw[2]])
+    mujoco.mju_quat2Mat(matrix, quat / math.hypot(*quat))
+    return matrix.reshape(3, 3)
 
 
 def _turn(axis: int, angle: float) -> np.ndarray:
@@ -264,8 +279,8 @@ GRASPS: Final[dict[str, tuple[tuple[float, float, float], np.ndarray]]] = {
     # the disc's rim, pinched from the robot's side: the hand tilted towards +y slides one finger
     # under the disc, the other over it (the disc is wider than the open fingers)
     "Plate": ((0.0, -0.035, 0.025), _turn(0, PLATE_TILT)),
-    # the bar between the discs, from the robot's side with the hand near horizontal (the discs
-    # are wider than the open fingers)
+    # the bar between the discs (which are wider than the open fingers), from the robot's side
+    # with the hand tilted far enough for the fingers to pass under the top disc
     "Dumbbell": ((0.0, 0.0, -0.008), _turn(1, -DUMBBELL_TILT)),
 }
 
@@ -287,14 +302,15 @@ def joint_action(
     step = POSITION_GAIN * (target - site)
     # height and travel are capped apart, so that a long travel does not drown a height error
     # (a held object's weight makes the arm sag)
-    norm = float(np.linalg.norm(step[:2]))
+    norm = math.hypot(step[0], step[1])
     if norm > MAX_STEP:
         step[:2] *= MAX_STEP / norm
     step[2] = min(max(step[2], -MAX_STEP), MAX_STEP)
-    # orientation error: ½ Σ rᵢ × r*ᵢ over the columns
-    turn = 0.5 * np.cross(rotation.T, target_rotation.T).sum(axis=0)
+    # orientation error: the axis part of the rotation from `rotation` to `target_rotation`
+    e = target_rotation @ rotation.T
+    turn = 0.5 * np.array([e[2, 1] - e[1, 2], e[0, 2] - e[2, 0], e[1, 0] - e[0, 1]])
     twist = np.concatenate([step, ROTATION_GAIN * turn])
-    dq = jac.T @ np.linalg.solve(jac @ jac.T + DAMPING**2 * np.eye(6), twist)
+    dq = jac.T @ np.linalg.solve(jac @ jac.T + _DAMPING_6, twist)
     action = dq / JOINT_DELTA
     peak = float(np.abs(action).max())
     return action / peak if peak > 1.0 else action
@@ -361,15 +377,15 @@ def _act_one(script: TaskScript, row: np.ndarray, fields: dict[str, slice]) -> n
     error = grasp_point - site
     approach = script.grasp_tilt @ DOWN
     depth = float(error @ approach)
-    lateral = float(np.linalg.norm(error - depth * approach))
+    lateral = math.hypot(*(error - depth * approach))
     at_grasp = lateral < 0.006 and abs(depth) < 0.012
     # the fingers stopped on something: short of closed (or, opening from inside, just off it)
     lowest = CLOSED_GAP + (0.004 if script.take > 0 else 0.0008)
     something_held = lowest < gap < 2 * OPEN_FINGER - 0.008
-    holding = float(np.linalg.norm(error)) < 0.025 and something_held and finger_speed < 0.01
+    holding = math.hypot(*error) < 0.025 and something_held and finger_speed < 0.01
 
     take, tilt = script.take, script.grasp_tilt
-    if script.done(obj, site):
+    if script.done(obj):
         tilt = script.carry_tilt
         if script.release:
             target, grip = site + np.array([0.0, 0.0, 0.05]), -take
@@ -379,7 +395,7 @@ def _act_one(script: TaskScript, row: np.ndarray, fields: dict[str, slice]) -> n
         goal = script.carry_target(obj)
         target, grip = site + (goal - obj), take
         tilt = script.carry_tilt
-        if script.release and float(np.linalg.norm(np.array(script.finish) - obj)) < 0.015:
+        if script.release and math.dist(script.finish, obj) < 0.015:
             grip = -take
     elif at_grasp:
         target, grip = grasp_point, take
