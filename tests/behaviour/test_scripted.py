@@ -8,11 +8,15 @@ from collections.abc import Callable, Iterator
 import numpy as np
 import pytest
 
-from compo_offline.behaviour.scripted import ScriptedError, ScriptedExpert, site_jacobian
+from compo_offline.behaviour.scripted import (
+    ScriptedError,
+    ScriptedExpert,
+    site_jacobian,
+    task_script,
+)
 from compo_offline.envs.composuite import CompoSuiteEnv
-from compo_offline.tasks import HORIZON, UnknownNameError, observation_layout
-
-pytestmark = pytest.mark.sim
+from compo_offline.envs.models import OBJECTS, TRASHCAN_POS
+from compo_offline.tasks import HORIZON, Task, UnknownNameError, all_tasks, observation_layout
 
 
 @pytest.fixture(scope="module")
@@ -44,6 +48,7 @@ def first_success(env: CompoSuiteEnv, seed: int) -> int | None:
     return None
 
 
+@pytest.mark.sim
 def test_kinematic_jacobian_equals_the_envs(build_env: Callable[[str], CompoSuiteEnv]) -> None:
     import mujoco
 
@@ -65,10 +70,12 @@ def test_kinematic_jacobian_equals_the_envs(build_env: Callable[[str], CompoSuit
     np.testing.assert_allclose(rotation, data.site_xmat[env._grip_site].reshape(3, 3), atol=1e-5)
 
 
+@pytest.mark.sim
 def test_solves_box_pickplace(build_env: Callable[[str], CompoSuiteEnv]) -> None:
     assert first_success(build_env("IIWA_Box_None_PickPlace"), seed=0) is not None
 
 
+@pytest.mark.sim
 def test_noise_is_seeded(build_env: Callable[[str], CompoSuiteEnv]) -> None:
     obs, _ = build_env("IIWA_Box_None_PickPlace").reset(seed=0)
     batch = np.stack([obs, obs])
@@ -97,10 +104,36 @@ def test_unknown_task_is_one_line() -> None:
     assert "\n" not in str(err.value)
 
 
+@pytest.mark.sim
 def test_observations_of_the_wrong_shape() -> None:
     expert = ScriptedExpert(["IIWA_Box_None_PickPlace"])
     with pytest.raises(ScriptedError, match=r"shape \(2, 93\); expected \(1, 93\)"):
         expert.act(np.zeros((2, 93)))
+
+
+def test_waypoints_clear_the_fixtures() -> None:
+    """The composed waypoints keep the held object clear of walls and the can's rim."""
+    wall_end = 0.11  # the GoalWall's free end (composuite.md §1.3)
+    for task in all_tasks():
+        script = task_script(task)
+        radius = OBJECTS[task.object].horizontal_radius
+        if task.objective in ("PickPlace", "Trashcan"):
+            assert script.carry_z - script.below > 0.90  # table 2's walls
+        if task.objective == "Trashcan":
+            assert script.carry_z - script.below > TRASHCAN_POS[2] + 0.16  # the can's rim
+        if task.obstacle == "GoalWall":
+            assert script.wall_detour_x is not None
+            assert script.wall_detour_x - radius > wall_end
+            assert script.wall_detour_x + radius < 0.29  # inside table 1's rim
+        if task.object == "Hollowbox" and task.objective == "Trashcan":
+            # lowered into the can, the grip site above the can's top (outside the env's test)
+            origin_z = script.finish[2]
+            assert origin_z < TRASHCAN_POS[2] + 0.105 < origin_z + script.grasp[2]
+
+
+def test_upright_box_reaches_its_bottom() -> None:
+    script = task_script(Task.parse("IIWA_Box_None_PickPlace"))
+    assert script.below == pytest.approx(0.03)
 
 
 # One task per objective and per obstacle, over the four robots and the four objects.
@@ -112,6 +145,7 @@ COVERING = [
 ]
 
 
+@pytest.mark.sim
 @pytest.mark.slow
 @pytest.mark.parametrize("task", COVERING)
 def test_solves_each_objective_and_obstacle(
@@ -121,6 +155,7 @@ def test_solves_each_objective_and_obstacle(
     assert [first_success(env, seed) is not None for seed in (0, 1)] == [True, True]
 
 
+@pytest.mark.sim
 @pytest.mark.slow
 def test_in_a_pool_with_same_step_resets() -> None:
     """Reactive, nothing to reset: after VectorEnv's same-step reset the next episode succeeds."""
