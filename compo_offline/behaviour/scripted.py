@@ -76,6 +76,7 @@ PLATE_TILT: Final = math.radians(60)  # about x
 DUMBBELL_TILT: Final = math.radians(58)  # about y: the fingers clear the top disc from 54°
 SHELF_PITCH: Final = math.radians(60)  # the hand towards the shelf, about x
 MAX_STEP: Final = 0.03  # metres of site motion asked for in one step, at most
+MAX_TURN: Final = 0.05  # radians of hand rotation asked for in one step, at most
 FINGER_REACH: Final = 0.02  # how far the fingertips reach below the grip site
 ALIGNED: Final = math.radians(10)  # the hand's tilt error under which it may take the object
 HOVER: Final = 0.06  # height above the grasp point from which the gripper descends
@@ -308,8 +309,13 @@ def joint_action(
     step[2] = min(max(step[2], -MAX_STEP), MAX_STEP)
     # orientation error: the axis part of the rotation from `rotation` to `target_rotation`
     e = target_rotation @ rotation.T
-    turn = 0.5 * np.array([e[2, 1] - e[1, 2], e[0, 2] - e[2, 0], e[1, 0] - e[0, 1]])
-    twist = np.concatenate([step, ROTATION_GAIN * turn])
+    turn = 0.5 * ROTATION_GAIN * np.array([e[2, 1] - e[1, 2], e[0, 2] - e[2, 0], e[1, 0] - e[0, 1]])
+    # capped like the travel: an uncapped large turn would slow every other joint to a crawl
+    # when the actions are scaled down together
+    size = math.hypot(*turn)
+    if size > MAX_TURN:
+        turn *= MAX_TURN / size
+    twist = np.concatenate([step, turn])
     dq = jac.T @ np.linalg.solve(jac @ jac.T + _DAMPING_6, twist)
     action = dq / JOINT_DELTA
     peak = float(np.abs(action).max())
