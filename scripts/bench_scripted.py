@@ -12,7 +12,7 @@ evaluation) against one window of uniform random actions in the same pool (the a
 `env.step` of the same tasks in the same workers).
 
 Usage: python scripts/bench_scripted.py [--seeds 10] [--tasks NAME_OR_ELEMENT ...]
-    [--results runs/bench_scripted.jsonl] [--figure docs/scripted_success.png]
+    [--results runs/bench_scripted.jsonl] [--figure docs/scripted_success.png] [--summary-only]
 `--tasks` takes task names and elements: elements of one axis add up, axes intersect
 (`--tasks Box Plate GoalWall` = Box or Plate tasks with the GoalWall).
 """
@@ -169,6 +169,9 @@ def main() -> None:
     parser.add_argument("--results", type=Path, default=Path("runs/bench_scripted.jsonl"))
     parser.add_argument("--figure", type=Path, default=Path("docs/scripted_success.png"))
     parser.add_argument("--no-speed", action="store_true")
+    parser.add_argument(
+        "--summary-only", action="store_true", help="summarize the results file, run nothing"
+    )
     args = parser.parse_args()
     tasks = select_tasks(args.tasks)
     seeds = list(range(args.seeds))
@@ -178,7 +181,7 @@ def main() -> None:
         f" {os.cpu_count()} cores · {date.today()}",
         flush=True,
     )
-    if not args.no_speed:
+    if not (args.no_speed or args.summary_only):
         sample = tasks[:: max(1, len(tasks) // 8)][:8]
         expert_rate, random_rate = speed(sample, args.workers)
         print(
@@ -187,7 +190,7 @@ def main() -> None:
             flush=True,
         )
     start = time.perf_counter()
-    for lo in range(0, len(tasks), args.pool_size):
+    for lo in range(0, 0 if args.summary_only else len(tasks), args.pool_size):
         done = read_results(args.results)
         chunk = tasks[lo : lo + args.pool_size]
         todo = [s for s in seeds if any((t.name, s) not in done for t in chunk)]
