@@ -1,12 +1,17 @@
-"""Shared fixtures: the repository paths, the published split lists and a CLI runner."""
+"""Shared fixtures: repository paths, the published split lists, a CLI runner, built envs."""
 
 from __future__ import annotations
 
 import json
+from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import pytest
 from typer.testing import CliRunner
+
+if TYPE_CHECKING:
+    from compo_offline.envs.composuite import CompoSuiteEnv
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -49,3 +54,20 @@ def split_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
     train, test = [t.to_list() for t in RUN_TASKS[:2]], [RUN_TASKS[2].to_list()]
     path.write_text(json.dumps({"train": train, "test": test}))
     return path
+
+
+@pytest.fixture(scope="session")
+def build_env() -> Iterator[Callable[[str], CompoSuiteEnv]]:
+    """Environments are expensive to build (0.6-1.9 s): each task once per test session."""
+    from compo_offline.envs import make
+
+    built: dict[str, CompoSuiteEnv] = {}
+
+    def build(task: str) -> CompoSuiteEnv:
+        if task not in built:
+            built[task] = make(task)
+        return built[task]
+
+    yield build
+    for env in built.values():
+        env.close()

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import copy
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 
 import numpy as np
 import pytest
@@ -17,22 +17,6 @@ from compo_offline.behaviour.scripted import (
 from compo_offline.envs.composuite import CompoSuiteEnv
 from compo_offline.envs.models import OBJECTS, TRASHCAN_POS
 from compo_offline.tasks import HORIZON, Task, UnknownNameError, all_tasks, observation_layout
-
-
-@pytest.fixture(scope="module")
-def build_env() -> Iterator[Callable[[str], CompoSuiteEnv]]:
-    from compo_offline.envs import make
-
-    built: dict[str, CompoSuiteEnv] = {}
-
-    def build(task: str) -> CompoSuiteEnv:
-        if task not in built:
-            built[task] = make(task)
-        return built[task]
-
-    yield build
-    for env in built.values():
-        env.close()
 
 
 def first_success(env: CompoSuiteEnv, seed: int) -> int | None:

@@ -1,12 +1,6 @@
-"""Environments are expensive to build (0.6-1.9 s): build each task once per test session."""
+"""Tasks the environment tests share (`build_env`, in tests/conftest.py, builds each once)."""
 
 from __future__ import annotations
-
-from collections.abc import Callable, Iterator
-
-import pytest
-
-from compo_offline.envs.composuite import CompoSuiteEnv
 
 # Four tasks that together hold each of the 16 elements once.
 COVERING_TASKS = (
@@ -15,19 +9,3 @@ COVERING_TASKS = (
     "Kinova3_Plate_ObjectDoor_Shelf",
     "Panda_Hollowbox_ObjectWall_Trashcan",
 )
-
-
-@pytest.fixture(scope="session")
-def build_env() -> Iterator[Callable[[str], CompoSuiteEnv]]:
-    from compo_offline.envs import make
-
-    built: dict[str, CompoSuiteEnv] = {}
-
-    def build(task: str) -> CompoSuiteEnv:
-        if task not in built:
-            built[task] = make(task)
-        return built[task]
-
-    yield build
-    for env in built.values():
-        env.close()
