@@ -300,23 +300,29 @@ def collect_scripted_tasks(
             recorders = [_Recorder(writer, quiet) for writer in writers]
             env_kwargs = {"horizon": cfg.env.horizon, "reward_shaping": cfg.env.reward_shaping}
             pool = stack.enter_context(VectorEnv(tasks, num_workers=workers, env_kwargs=env_kwargs))
-            obs, _ = pool.reset(seed=[seed for _, seed in chunk])
-            for _ in range(budget):
-                actions = np.concatenate([e.act(obs[i : i + 1]) for i, e in enumerate(experts)])
-                next_obs, rewards, terminated, truncated, infos = pool.step(actions)
-                for i, recorder in enumerate(recorders):
-                    info = infos[i].get("final_info", infos[i])
-                    recorder.record(obs[i], actions[i], float(rewards[i]), bool(terminated[i]),
-                                    bool(truncated[i]), info)  # fmt: skip
-                obs = next_obs
-                bar.update(len(chunk))
-                episodes = sum(r.episodes for r in recorders)
-                if episodes and (terminated.any() or truncated.any()):
-                    successes = sum(r.successes for r in recorders)
-                    bar.set_postfix(episodes=episodes, success=f"{successes / episodes:.0%}")
-            for recorder, writer in zip(recorders, writers, strict=True):
-                recorder.finish()
-                paths.append(writer.finish())
+            try:
+                obs, _ = pool.reset(seed=[seed for _, seed in chunk])
+                for _ in range(budget):
+                    actions = np.concatenate([e.act(obs[i : i + 1]) for i, e in enumerate(experts)])
+                    next_obs, rewards, terminated, truncated, infos = pool.step(actions)
+                    for i, recorder in enumerate(recorders):
+                        info = infos[i].get("final_info", infos[i])
+                        recorder.record(obs[i], actions[i], float(rewards[i]), bool(terminated[i]),
+                                        bool(truncated[i]), info)  # fmt: skip
+                    obs = next_obs
+                    bar.update(len(chunk))
+                    if terminated.any() or truncated.any():
+                        episodes = sum(r.episodes for r in recorders)
+                        successes = sum(r.successes for r in recorders)
+                        bar.set_postfix(episodes=episodes, success=f"{successes / episodes:.0%}")
+                for recorder, writer in zip(recorders, writers, strict=True):
+                    recorder.finish()
+                    paths.append(writer.finish())
+            except DiskFull:  # as `_record_task`: these tasks start over, keep no partial rows
+                for writer in writers:
+                    if not writer.path.exists():
+                        writer.discard()
+                raise
         bar.close()
     return paths
 

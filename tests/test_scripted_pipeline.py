@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import errno
 import json
 from pathlib import Path
 
@@ -14,6 +15,7 @@ from compo_offline.config import compose
 from compo_offline.data import verify_path
 from compo_offline.errors import UserError
 from compo_offline.evaluate import EvalError, run_eval, scripted_eval_dir
+from compo_offline.io import DiskFull
 from compo_offline.tasks import Task
 
 pytestmark = pytest.mark.sim
@@ -68,6 +70,19 @@ def test_scripted_collection_refusals_write_nothing(tmp_path: Path) -> None:
     (path,) = run_collect(collect_config(tmp_path, [PICK, PUSH], "shards=2", "shard=1"),
                           progress=False)  # fmt: skip
     assert path.parent.name == PUSH
+
+
+def test_a_full_disk_leaves_no_partial_task_behind(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    def no_space(*_: object, **__: object) -> None:
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(h5py.Dataset, "__setitem__", no_space)  # assembling data.hdf5 fails
+    with pytest.raises(DiskFull, match="no space left on device writing"):
+        run_collect(collect_config(tmp_path, [PICK, PUSH]), progress=False)
+    left = {p.name for p in (tmp_path / "scripted").glob("*/*")}
+    assert left == {".lock"}  # no partial rows, no data file: only the writers' lock files
 
 
 def eval_config(runs: Path, *extra: str):
