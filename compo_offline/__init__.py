@@ -19,7 +19,7 @@ register_when_gymnasium_loads()
 def __getattr__(name: str) -> Any:
     # `compo_offline.load_policy` without importing torch for every user of the package
     if name == "load_policy":
-        from compo_offline.train import load_policy
+        from compo_offline.runs import load_policy
 
         return load_policy
     raise AttributeError(f"module 'compo_offline' has no attribute {name!r}")

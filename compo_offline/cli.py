@@ -193,7 +193,8 @@ def train(
         _sweep("train", args, resume=resume)
         return
     from compo_offline.config import compose
-    from compo_offline.train import TrainingInterrupted, run_dir, run_train
+    from compo_offline.runs import run_dir
+    from compo_offline.train import TrainingInterrupted, run_train
 
     cfg = compose("train", args)
     try:

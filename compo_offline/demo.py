@@ -88,7 +88,8 @@ def _train_overrides(cfg: Any, out: Path, algo: str) -> list[str]:
 
 def _demo_train(cfg: Any, out: Path) -> str:
     from compo_offline.config import compose
-    from compo_offline.train import CHECKPOINT, run_dir, run_train
+    from compo_offline.runs import CHECKPOINT, run_dir
+    from compo_offline.train import run_train
 
     lines = []
     for algo in cfg.demo.algos:

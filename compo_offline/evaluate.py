@@ -30,7 +30,6 @@ from __future__ import annotations
 import csv
 import json
 import os
-import pickle
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from importlib import metadata
@@ -44,13 +43,21 @@ from compo_offline.envs import VectorEnv
 from compo_offline.envs.vector import make_env, single_torch_thread
 from compo_offline.errors import UserError
 from compo_offline.io import atomic_write_text, sha256_file
+from compo_offline.runs import (
+    EPISODES,
+    EVAL_DIR,
+    POLICY,
+    SETTINGS,
+    SPLIT,
+    SUMMARY,
+    VIDEOS,
+    eval_target,
+    load_policy,
+    scripted_eval_dir,
+)
 from compo_offline.splits import Split, load_task_list
-from compo_offline.tasks import Task, observation_layout, task_set_label
+from compo_offline.tasks import Task
 
-EVAL_DIR: Final = "eval"
-EPISODES: Final = "episodes.csv"
-SUMMARY: Final = "summary.json"
-SETTINGS: Final = "settings.json"
 COLUMNS: Final = ("task", "group", "episode", "return", "success", "steps", "env_seed")
 GROUPS: Final = ("train", "expert", "test")
 GL_BACKENDS: Final = ("egl", "osmesa", "glfw")
@@ -327,13 +334,6 @@ class EvalResult:
     summary: dict[str, Any]
 
 
-def eval_run_dir(cfg: Any) -> Path:
-    """`run=` when given, else the run directory the training overrides name."""
-    from compo_offline.train import run_dir
-
-    return Path(cfg.run) if cfg.run is not None else run_dir(cfg)
-
-
 def task_groups(split: Split) -> list[tuple[Task, str]]:
     """The split's tasks in order with their group: train (or expert), then test."""
     expert = set(split.expert or ())
@@ -350,26 +350,19 @@ def run_eval(cfg: Any, *, progress: bool = True) -> EvalResult:
         raise EvalError(
             "tasks= applies to policy=scripted; a trained run is evaluated on its split's tasks"
         )
-    directory = eval_run_dir(cfg)
+    directory = eval_target(cfg)
     if not directory.is_dir() or not any(directory.iterdir()):
         state = "is empty" if directory.is_dir() else "does not exist"
         raise EvalError(
             f"run directory {directory} {state}; train it first (compo train with the same "
             "overrides) or name a finished run: compo eval RUN_DIR"
         )
-    if not (directory / "split.json").is_file():
-        raise EvalError(f"no split.json in {directory}: not a run directory of compo train")
-    groups = task_groups(load_task_list(directory / "split.json"))
-    policy = _load_policy(directory, cfg)
-    settings = {"policy_sha256": sha256_file(directory / "policy.pt")}
+    if not (directory / SPLIT).is_file():
+        raise EvalError(f"no {SPLIT} in {directory}: not a run directory of compo train")
+    groups = task_groups(load_task_list(directory / SPLIT))
+    policy = load_policy(directory, device=cfg.device, env=cfg.env)
+    settings = {"policy_sha256": sha256_file(directory / POLICY)}
     return _evaluate(cfg, lambda _: policy.act, groups, directory, settings, progress)
-
-
-def scripted_eval_dir(cfg: Any, tasks: Sequence[Task]) -> Path:
-    """`<paths.runs>/scripted/<task-set label>[-noise_<σ>]`: where policy=scripted writes eval/."""
-    noise = float(cfg.behaviour.noise)
-    suffix = f"-noise_{noise:g}" if noise > 0 else ""
-    return Path(cfg.paths.runs) / "scripted" / f"{task_set_label(tasks)}{suffix}"
 
 
 def _run_scripted_eval(cfg: Any, progress: bool) -> EvalResult:
@@ -459,7 +452,7 @@ def _evaluate(
             f.flush()
             os.fsync(f.fileno())
             bar.update(len(batch))
-            videos += _write_videos(out / "videos", batch, opts.video_every)
+            videos += _write_videos(out / VIDEOS, batch, opts.video_every)
 
     summary = summarize(
         [rows[key] for key in sorted(wanted)],
@@ -522,36 +515,6 @@ def _check_options(opts: Any) -> None:
             raise EvalError(f"eval.{key} must be >= {low}, got {opts[key]}")
     if opts.tasks_per_pool is not None and opts.tasks_per_pool < 1:
         raise EvalError(f"eval.tasks_per_pool must be >= 1 or null, got {opts.tasks_per_pool}")
-
-
-def _load_policy(directory: Path, cfg: Any) -> Any:
-    """load_policy, after checking that policy.pt exists, reads, and fits the env's observations."""
-    import torch
-
-    from compo_offline.train import POLICY, load_policy, resolve_device
-
-    path = directory / POLICY
-    if not path.is_file():
-        raise EvalError(
-            f"no {POLICY} in {directory}: the run has not finished (compo train --resume)"
-        )
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    except (RuntimeError, EOFError, pickle.UnpicklingError) as err:
-        raise EvalError(f"cannot read {path}: {str(err).splitlines()[0]}") from None
-    expected = observation_layout(cfg.env.task_id_obs).dim
-    if state["obs_dim"] != expected:
-        raise EvalError(
-            f"{path} takes {state['obs_dim']}-dim observations but the env gives {expected} "
-            f"(env.task_id_obs={cfg.env.task_id_obs}); evaluate with the run's env settings"
-        )
-    try:
-        return load_policy(directory, device=str(resolve_device(cfg.device)))
-    except RuntimeError as err:  # load_state_dict: missing keys or other shapes
-        first = str(err).splitlines()[0]
-        raise EvalError(
-            f"{path}: the actor's weights do not fit its config's network ({first})"
-        ) from None
 
 
 def _prepare_eval_dir(out: Path, settings: dict[str, Any]) -> dict[tuple[str, int], list[str]]:

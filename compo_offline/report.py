@@ -1,7 +1,8 @@
 """`compo report`: paper-style result tables and a figure from every evaluated run.
 
 `run_report(cfg)` walks the run tree `<runs>/<dataset>/<sampling>/<algo>/seed_<n>[-split_<m>]/`
-(see `compo_offline.train`), reads each run's `eval/episodes.csv` and writes to `<runs>/report/`:
+(`compo_offline.runs.train_runs`), reads each run's `eval/episodes.csv` and writes to
+`<runs>/report/`:
 
     results.csv  results.md  results.tex  results.png  missing.txt
 
@@ -28,6 +29,7 @@ from omegaconf import OmegaConf
 
 from compo_offline.errors import UserError
 from compo_offline.io import atomic_write_text
+from compo_offline.runs import CONFIG, EPISODES, EVAL_DIR, SETTINGS, train_runs
 from compo_offline.tasks import ELEMENTS, Task
 
 METRICS = ("train_return", "test_return", "train_success", "test_success")
@@ -35,14 +37,11 @@ HEADERS = ("Train Return", "Test Return", "Train Success", "Test Success")
 ALGO_NAMES = {"bc": "BC", "iql": "IQL", "cp_bc": "CP-BC", "cp_iql": "CP-IQL"}
 DATASET_ORDER = ("expert", "medium", "medium-replay", "warmstart", "random")
 SAMPLING_ORDER = ("uniform", "compositional", "restricted", "smallscale", "custom")
-EPISODES = Path("eval") / "episodes.csv"
-SETTINGS = Path("eval") / "settings.json"
 CAPTION = (
     "Mean ± std over seeds (population std, ddof=0). Train: train and expert tasks; "
     "Test: zero-shot tasks. Per seed: mean over each task's episodes, then over tasks."
 )
 
-_SEED_DIR = re.compile(r"seed_(\d+)(?:-split_\d+)?")
 _SIDE = {"train": "train", "expert": "train", "test": "test"}  # episodes.csv group -> column
 
 
@@ -135,30 +134,25 @@ def _collect(
     groups: dict[tuple[str, str, str], list[_Seed]] = defaultdict(list)
     mujoco: dict[str, list[str]] = defaultdict(list)  # version -> runs evaluated on it
     problems, warnings = [], []
-    for directory in sorted(c.parent for c in runs.rglob("config.yaml") if c.is_file()):
-        match = _SEED_DIR.fullmatch(directory.name)
-        if match is None:
-            continue  # Hydra, behaviour and report folders are not seed_<n> run directories
-        where = directory.relative_to(runs).as_posix()
-        *_, dataset, sampling, algo, _ = directory.resolve().parts
-        cfg: Any = OmegaConf.load(directory / "config.yaml")
+    for run in train_runs(runs):
+        where, episodes = run.where, run.path / EVAL_DIR / EPISODES
+        cfg: Any = OmegaConf.load(run.path / CONFIG)
         said = (OmegaConf.select(cfg, "dataset.name"), OmegaConf.select(cfg, "seed"))
-        if said[0] not in (None, dataset) or said[1] not in (None, int(match[1])):
+        if said[0] not in (None, run.dataset) or said[1] not in (None, run.seed_number):
             problems.append(
                 f"inconsistent (skipped): {where}: its config.yaml says "
                 f"dataset {said[0]}, seed {said[1]}"
             )
-        elif (directory / EPISODES).is_file() and _torn(directory / EPISODES):
+        elif episodes.is_file() and _torn(episodes):
             line = (
-                f"incomplete (skipped): {where}: the last row of {EPISODES.as_posix()} is cut "
+                f"incomplete (skipped): {where}: the last row of {EVAL_DIR}/{EPISODES} is cut "
                 f"(an interrupted evaluation); compo eval {where} completes it"
             )
             problems.append(line)
             warnings.append(line)
-        elif (directory / EPISODES).is_file():
-            seed = directory.name.removeprefix("seed_")
-            groups[dataset, sampling, algo].append(_read_seed(directory / EPISODES, seed))
-            mujoco[_mujoco_version(directory / SETTINGS)].append(where)
+        elif episodes.is_file():
+            groups[run.dataset, run.sampling, run.algo].append(_read_seed(episodes, run.seed))
+            mujoco[_mujoco_version(run.path / EVAL_DIR / SETTINGS)].append(where)
         else:
             problems.append(f"unevaluated: {where}")
     if len(mujoco) > 1:
@@ -323,7 +317,7 @@ def run_report(cfg: Any, *, runs_dir: str | os.PathLike[str] | None = None) -> R
     if not groups:
         found = f" ({len(problems)} run(s) without it)" if problems else ""
         raise UserError(
-            f"no evaluated runs under {runs}: no <run>/{EPISODES.as_posix()}{found}; "
+            f"no evaluated runs under {runs}: no <run>/{EVAL_DIR}/{EPISODES}{found}; "
             "run compo eval first"
         )
     rows = [_row(key, groups[key]) for key in sorted(groups, key=_row_key)]

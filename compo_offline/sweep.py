@@ -98,14 +98,12 @@ def _run(command: str, cfg: DictConfig, resume: bool) -> None:
 
 def _output(command: str, cfg: DictConfig) -> Path:
     """Where the job writes: its run directory, or the dataset folder for collect."""
-    if command == "train":
-        from compo_offline.train import run_dir
+    from compo_offline.runs import eval_target, run_dir
 
+    if command == "train":
         return run_dir(cfg)
     if command == "eval":
-        from compo_offline.evaluate import eval_run_dir
-
-        return eval_run_dir(cfg)
+        return eval_target(cfg)
     return Path(cfg.data.root) / cfg.dataset.folder
 
 

@@ -3,7 +3,7 @@
 `run_train(cfg)` reads the split, loads the train tasks (the compositional mix reads the
 split's expert tasks from the expert dataset), trains for `train.steps` updates on batches of
 #tasks × `train.batch_per_task` transitions and writes everything to the run directory, a pure
-function of the config:
+function of the config (`compo_offline.runs`):
 
     <paths.runs>/<dataset>/<sampling>[-<element>]/<algo>/seed_<n>[-split_<k>]/
         config.yaml  split.json  meta.json  metrics.csv  checkpoint.pt  policy.pt
@@ -16,8 +16,6 @@ second signal stops at once, and a resume starts from the last checkpoint saved.
 
 from __future__ import annotations
 
-import csv
-import io
 import json
 import math
 import platform
@@ -36,16 +34,26 @@ import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from compo_offline.algos import TensorBatch, algo_label, build_algorithm
+from compo_offline.algos import TensorBatch, build_algorithm
 from compo_offline.config import differences, to_yaml
 from compo_offline.errors import UserError
-from compo_offline.io import (
-    FolderLock,
-    atomic_write_bytes,
-    atomic_write_text,
-    write_errors_reported,
-)
+from compo_offline.io import FolderLock, atomic_write_text, write_errors_reported
 from compo_offline.resources import splits_dir
+from compo_offline.runs import (
+    CHECKPOINT,
+    CONFIG,
+    META,
+    METRICS,
+    POLICY,
+    SPLIT,
+    MetricsCSV,
+    Policy,
+    load_torch,
+    resolve_device,
+    run_dir,
+    save_policy,
+    save_torch,
+)
 from compo_offline.splits import (
     Split,
     canonical_family,
@@ -56,10 +64,7 @@ from compo_offline.splits import (
 from compo_offline.tasks import ACTION_DIM, OBS_DIM, Task
 from compo_offline.threads import use_threads
 
-CHECKPOINT = "checkpoint.pt"
-CONFIG = "config.yaml"
-POLICY = "policy.pt"
-METRICS = "metrics.csv"
+RATE = "updates_per_s"  # the metrics column of the updates per second since the last row
 
 
 class TrainingError(UserError):
@@ -84,23 +89,7 @@ class TrainResult:
     final_losses: dict[str, float]
 
 
-# --- run directory and split ----------------------------------------------------------------
-
-
-def sampling_label(cfg: Any) -> str:
-    """`uniform`, `restricted-IIWA`, ...; for `split=`, `custom-<file stem>` or `published-...`."""
-    if cfg.split is not None:
-        return split_source(cfg.split)[1]
-    family = canonical_family(cfg.sampling.name)
-    return f"{family}-{cfg.element}" if cfg.element is not None else family
-
-
-def run_dir(cfg: Any) -> Path:
-    """The run directory of a training config."""
-    seed = f"seed_{cfg.seed}"
-    if cfg.split is None and cfg.split_seed != cfg.seed:
-        seed += f"-split_{cfg.split_seed}"
-    return Path(cfg.paths.runs) / cfg.dataset.name / sampling_label(cfg) / algo_label(cfg) / seed
+# --- split and data -------------------------------------------------------------------------
 
 
 def resolve_split(cfg: Any) -> Split:
@@ -124,24 +113,6 @@ def missing_data_message(missing: dict[Task, str], total: int, root: str) -> str
         f"{Path(root).absolute()} ({shown}{', ...' if len(missing) > 3 else ''}); run `{collect}`, "
         "or extract the published archives there, or set data.root="
     )
-
-
-def resolve_device(name: str) -> torch.device:
-    """`auto` is CUDA when available, else CPU; a device this machine lacks is a TrainingError."""
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    device = torch.device(name)
-    if device.type == "cuda":
-        count = torch.cuda.device_count() if torch.cuda.is_available() else 0
-        if count == 0 or (device.index or 0) >= count:
-            build = f"CUDA {torch.version.cuda}" if torch.version.cuda else "a CPU-only build"
-            raise TrainingError(
-                f"device={name}: torch ({build}) sees {count} CUDA device(s); valid here: "
-                + ", ".join(["auto", "cpu", *(f"cuda:{i}" for i in range(count))])
-            )
-    if device.type == "mps" and not torch.backends.mps.is_available():
-        raise TrainingError(f"device={name}: MPS is not available here; valid here: auto, cpu")
-    return device
 
 
 # --- the run's files ---------------------------------------------------------------------------
@@ -200,31 +171,9 @@ def _prepare_run_dir(cfg: Any, directory: Path, split: Split, resume: bool) -> N
             )
     directory.mkdir(parents=True, exist_ok=True)
     atomic_write_text(saved, to_yaml(cfg))
-    atomic_write_text(directory / "split.json", split.to_json())
+    atomic_write_text(directory / SPLIT, split.to_json())
     meta = {"git_commit": _git_commit(), "versions": _versions()}
-    atomic_write_text(directory / "meta.json", json.dumps(meta, indent=2) + "\n")
-
-
-class MetricsLog:
-    """metrics.csv: one row per `log_every` updates; a resume drops rows past the checkpoint."""
-
-    def __init__(self, path: Path, keys: list[str], resume_step: int) -> None:
-        self.path = path
-        self.columns = ["step", *keys, "updates_per_s"]
-        rows: list[list[str]] = []
-        if resume_step and path.exists():
-            with path.open(newline="") as f:
-                rows = [r for r in list(csv.reader(f))[1:] if r and int(r[0]) <= resume_step]
-        with path.open("w", newline="") as f:
-            writer = csv.writer(f)
-            writer.writerow(self.columns)
-            writer.writerows(rows)
-
-    def write(self, step: int, values: dict[str, float], rate: float) -> None:
-        """Append one row; columns without a value this time (evaluation) stay empty."""
-        cells = [f"{values[k]:.6g}" if k in values else "" for k in self.columns[1:-1]]
-        with self.path.open("a", newline="") as f:
-            csv.writer(f).writerow([step, *cells, f"{rate:.2f}"])
+    atomic_write_text(directory / META, json.dumps(meta, indent=2) + "\n")
 
 
 # --- checkpoints ---------------------------------------------------------------------------------
@@ -238,32 +187,15 @@ def _save_checkpoint(directory: Path, agent: Any, sampler: Any, step: int) -> No
         "sampler_rng": json.dumps(sampler.rng_state()),
         "torch_rng": torch.get_rng_state(),
     }
-    _save(state, directory / CHECKPOINT)
+    save_torch(state, directory / CHECKPOINT)
 
 
 def _load_checkpoint(directory: Path, agent: Any, sampler: Any, device: torch.device) -> int:
-    state = torch.load(directory / CHECKPOINT, map_location=device, weights_only=True)
+    state = load_torch(directory / CHECKPOINT, device)
     agent.load_state_dict(state["agent"])
     sampler.set_rng_state(json.loads(state["sampler_rng"]))
     torch.set_rng_state(state["torch_rng"].cpu())
     return int(state["step"])
-
-
-def _save_policy(directory: Path, cfg: Any, agent: Any) -> None:
-    state = {
-        "config": to_yaml(cfg),
-        "obs_dim": OBS_DIM,
-        "action_dim": ACTION_DIM,
-        "actor": agent.actor.state_dict(),
-    }
-    _save(state, directory / POLICY)
-
-
-def _save(state: dict[str, Any], path: Path) -> None:
-    """torch.save through memory: a full disk is then one clear error, the temporary removed."""
-    buffer = io.BytesIO()
-    torch.save(state, buffer)
-    atomic_write_bytes(path, buffer.getbuffer())
 
 
 class _Evaluator:
@@ -390,15 +322,17 @@ def run_train(cfg: Any, *, resume: bool = False, progress: bool = True) -> Train
         raise TrainingError(missing_data_message(missing, len(split.train), cfg.data.root))
     if resume and not (directory / CHECKPOINT).exists() and not (directory / CONFIG).exists():
         raise TrainingError(f"nothing to resume: {directory} holds no run; train without --resume")
+    device = resolve_device(cfg.device)
     # one process trains a run at a time; a full disk is one line
     with FolderLock(directory, "run directory"), write_errors_reported(directory):
-        return _train(cfg, split, directory, expert, expert_dataset, resume, progress)
+        return _train(cfg, split, directory, device, expert, expert_dataset, resume, progress)
 
 
 def _train(
     cfg: Any,
     split: Split,
     directory: Path,
+    device: torch.device,
     expert: list[Task],
     expert_dataset: str,
     resume: bool,
@@ -410,7 +344,6 @@ def _train(
 
     opts = cfg.train
     resume = resume and (directory / CHECKPOINT).exists()  # killed before its first: start over
-    device = resolve_device(cfg.device)
     _check_batch_memory(len(split.train) * opts.batch_per_task, opts)
     _prepare_run_dir(cfg, directory, split, resume)
     use_threads(opts.threads)
@@ -438,7 +371,7 @@ def _train(
     autocast = torch.autocast(device.type, dtype=torch.bfloat16) if opts.bf16 else nullcontext()
 
     evaluator = _Evaluator(cfg, split.train, agent, device) if opts.eval_every else None
-    metrics: MetricsLog | None = None
+    metrics: MetricsCSV | None = None
     losses: dict[str, float] = {}
     bar = tqdm(total=opts.steps, initial=step, disable=not progress, unit="upd", dynamic_ncols=True)
     window_start, window_steps = time.perf_counter(), 0
@@ -459,13 +392,15 @@ def _train(
                 window_steps += 1
                 bar.update(1)
                 if metrics is None:
-                    keys = [*losses, *(_Evaluator.KEYS if evaluator else ())]
-                    metrics = MetricsLog(directory / METRICS, keys, step - 1 if resume else 0)
+                    columns = ["step", *losses, *(_Evaluator.KEYS if evaluator else ()), RATE]
+                    kept = step - 1 if resume else None
+                    metrics = MetricsCSV(directory / METRICS, columns, keep_through=kept)
                 if evaluator is not None and step % opts.eval_every == 0:
                     losses = {**losses, **evaluator.evaluate(step)}
                 if step % opts.log_every == 0 or step == opts.steps:
                     rate = window_steps / max(time.perf_counter() - window_start, 1e-9)
-                    metrics.write(step, losses, rate)
+                    cells = {k: f"{v:.6g}" for k, v in losses.items()}
+                    metrics.append({"step": step, **cells, RATE: f"{rate:.2f}"})
                     bar.set_postfix(
                         {**{k: f"{v:.4g}" for k, v in losses.items()}, "upd/s": f"{rate:.1f}"}
                     )
@@ -480,36 +415,5 @@ def _train(
             if evaluator is not None:
                 evaluator.close()
     _save_checkpoint(directory, agent, sampler, step)
-    _save_policy(directory, cfg, agent)
+    save_policy(directory, cfg, agent)
     return TrainResult(directory, step, losses)
-
-
-# --- policies for evaluation ---------------------------------------------------------------------
-
-
-class Policy:
-    """A trained actor: `act(observations) -> actions` on numpy arrays, deterministic."""
-
-    def __init__(self, agent: Any, device: torch.device) -> None:
-        self._agent = agent
-        self.device = device
-
-    def act(self, observations: np.ndarray) -> np.ndarray:
-        """(B, 93) or (93,) float observations → actions in [-1, 1]."""
-        obs = torch.as_tensor(np.asarray(observations, dtype=np.float32), device=self.device)
-        single = obs.ndim == 1
-        actions = self._agent.act(obs.unsqueeze(0) if single else obs).cpu().numpy()
-        return actions[0] if single else actions
-
-
-def load_policy(directory: str | Path, device: str = "cpu") -> Policy:
-    """The policy of a finished run directory (its policy.pt)."""
-    path = Path(directory) / POLICY
-    if not path.is_file():
-        raise TrainingError(f"no {POLICY} in {directory}: the run has not finished")
-    state = torch.load(path, map_location=device, weights_only=True)
-    cfg = OmegaConf.create(state["config"])
-    target = resolve_device(device)
-    agent = build_algorithm(cfg, state["obs_dim"], state["action_dim"], target)
-    agent.actor.load_state_dict(state["actor"])
-    return Policy(agent, target)

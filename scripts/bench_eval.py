@@ -26,8 +26,8 @@ from compo_offline.algos import build_algorithm
 from compo_offline.config import compose
 from compo_offline.envs import VectorEnv, make
 from compo_offline.evaluate import rollout_episodes, rollout_window
+from compo_offline.runs import Policy
 from compo_offline.tasks import ACTION_DIM, OBS_DIM, Task, all_tasks
-from compo_offline.train import Policy
 
 
 def serial(policy: Policy, tasks: list[Task], episodes: int, horizon: int) -> tuple[float, float]:

@@ -27,6 +27,7 @@ from compo_offline.evaluate import (
     rollout_window,
     run_eval,
 )
+from compo_offline.runs import RunError
 from compo_offline.tasks import Task
 from compo_offline.train import run_train
 from tests.data.synthetic_data import write_task
@@ -197,13 +198,13 @@ def test_refusals(trained: Path, tmp_path: Path) -> None:
     (tmp_path / "empty").mkdir()
     with pytest.raises(EvalError, match="is empty"):
         run_eval(eval_config(tmp_path / "empty"), progress=False)
-    with pytest.raises(EvalError, match="takes 93-dim observations but the env gives 77"):
+    with pytest.raises(RunError, match="takes 93-dim observations but the env gives 77"):
         run_eval(eval_config(trained, "env.task_id_obs=false"), progress=False)
 
     unfinished = tmp_path / "unfinished"
     shutil.copytree(trained, unfinished)
     (unfinished / "policy.pt").unlink()
-    with pytest.raises(EvalError, match=r"no policy\.pt in .*the run has not finished"):
+    with pytest.raises(RunError, match=r"no policy\.pt in .*the run has not finished"):
         run_eval(eval_config(unfinished), progress=False)
 
     broken = tmp_path / "broken"
@@ -212,7 +213,7 @@ def test_refusals(trained: Path, tmp_path: Path) -> None:
     first = next(iter(state["actor"]))
     state["actor"][first] = state["actor"][first][:, :5]
     torch.save(state, broken / "policy.pt")
-    with pytest.raises(EvalError, match="actor's weights do not fit its config's network"):
+    with pytest.raises(RunError, match="actor's weights do not fit its config's network"):
         run_eval(eval_config(broken), progress=False)
     assert not (broken / "eval").exists() and not (trained / "eval").exists()
 

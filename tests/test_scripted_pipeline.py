@@ -14,8 +14,9 @@ from compo_offline.collect import run_collect
 from compo_offline.config import compose
 from compo_offline.data import verify_path
 from compo_offline.errors import UserError
-from compo_offline.evaluate import EvalError, run_eval, scripted_eval_dir
+from compo_offline.evaluate import EvalError, run_eval
 from compo_offline.io import DiskFull
+from compo_offline.runs import scripted_eval_dir
 from compo_offline.tasks import Task
 
 pytestmark = pytest.mark.sim

@@ -14,9 +14,10 @@ from typer.testing import CliRunner
 from compo_offline.cli import app
 from compo_offline.config import compose
 from compo_offline.resources import published_splits_dir
+from compo_offline.runs import load_policy, run_dir
 from compo_offline.splits import check_split_file
 from compo_offline.tasks import Task, all_tasks
-from compo_offline.train import TrainingError, load_policy, resolve_split, run_dir, run_train
+from compo_offline.train import TrainingError, resolve_split, run_train
 
 ALL_TASKS = set(all_tasks())
 

@@ -45,6 +45,7 @@ from compo_offline.data import DatasetWriter
 from compo_offline.data.layout import task_dir
 from compo_offline.errors import UserError
 from compo_offline.io import FolderLock, atomic_write_text
+from compo_offline.runs import ppo_run_dir, resolve_device
 from compo_offline.tasks import ACTION_DIM, OBS_DIM, Task, task_set_label
 from compo_offline.threads import use_threads
 
@@ -65,12 +66,6 @@ METRIC_KEYS: Final = (
 
 class BehaviourRunError(UserError):
     """A PPO run that cannot be used: changed config, missing tasks, not a run directory."""
-
-
-def ppo_run_dir(cfg: Any, tasks: list[Task]) -> Path:
-    """`<paths.runs>/behaviour/ppo/<task-set label>/seed_<n>`."""
-    seed = 0 if cfg.seed is None else int(cfg.seed)
-    return Path(cfg.paths.runs) / "behaviour" / "ppo" / task_set_label(tasks) / f"seed_{seed}"
 
 
 @dataclass(frozen=True)
@@ -307,7 +302,6 @@ class PPORun:
         from tqdm import tqdm
 
         from compo_offline.envs import VectorEnv
-        from compo_offline.train import resolve_device
 
         use_threads(self.behaviour.threads)  # the env workers wait while the update runs
         device = resolve_device(self.cfg.device)
