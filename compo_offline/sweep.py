@@ -5,9 +5,10 @@ machinery, which expands the sweep (comma lists, `range()`, `glob()`, `hydra.swe
 `experiment=` preset) and runs the jobs through the chosen `hydra/launcher` (basic, joblib,
 submitit_local, submitit_slurm). Each job turns Hydra's config into the typed config, calls the
 run function and records itself in `<sweep dir>/jobs/<num>.json`: a failed job is recorded and
-returns, so the other jobs go on. The sweep folder is
-`<paths.runs>/sweeps/<command>/<timestamp>/` (Hydra's per-job folders, `.submitit/`), and
-`index.jsonl` there merges the job records, one line per job, once the launcher returns.
+returns, so the other jobs go on. The sweep folder is `hydra.sweep.dir` of
+`conf/hydra/default.yaml`, `<paths.runs>/sweeps/<command>/<timestamp>/` (Hydra's per-job folders,
+`.submitit/`), and `index.jsonl` there merges the job records, one line per job, once the
+launcher returns.
 
 On Slurm (`hydra/launcher=slurm` or `submitit_slurm`) the sweep also watches its jobs: a job still
 PENDING after `COMPO_PENDING_NOTICE_S` seconds (default 120) is named once with Slurm's reason (a
@@ -105,6 +106,15 @@ def _output(command: str, cfg: DictConfig) -> Path:
     if command == "eval":
         return eval_target(cfg)
     return Path(cfg.data.root) / cfg.dataset.folder
+
+
+def _quoted(value: str) -> str:
+    """`value` as a quoted Hydra override value: spaces, commas and quotes stay literal."""
+    # Hydra's grammar: in a quoted value a quote is escaped by a backslash, and backslashes
+    # that precede a quote or end the value are doubled
+    body = re.sub(r"(\\*)'", lambda m: 2 * m[1] + "\\'", value)
+    body = re.sub(r"(\\+)$", lambda m: 2 * m[1], body)
+    return f"'{body}'"
 
 
 def _job(command: str, resume: bool, raw: DictConfig) -> dict[str, Any]:
@@ -315,14 +325,7 @@ def run_sweep(command: str, overrides: list[str], *, resume: bool = False) -> Sw
     for override in overrides:
         if "=" not in override and not override.startswith("~"):
             raise ConfigError(f"not an override: {override!r}; write key=value, e.g. seed=0,1")
-    stamp = datetime.now().strftime("%Y-%m-%d_%H-%M-%S")
-    folders = [
-        f"hydra.sweep.dir=${{paths.runs}}/sweeps/{command}/{stamp}",
-        f"hydra.run.dir=${{paths.runs}}/hydra/{command}/{stamp}",
-        "hydra.job.chdir=false",
-        "hydra.mode=MULTIRUN",
-    ]
-    args = [*overrides, *folders]
+    args = [*overrides, "hydra.mode=MULTIRUN"]
     task = functools.partial(_job, command, resume)
     if GlobalHydra.instance().is_initialized():
         GlobalHydra.instance().clear()
@@ -336,10 +339,12 @@ def run_sweep(command: str, overrides: list[str], *, resume: bool = False) -> Sw
             _check_jobs(command, hydra, master)
             if sweep_dir.exists():  # another sweep of this command started in the same second
                 raise ConfigError(f"sweep folder {sweep_dir} exists already; start again")
+            # the launch composes again, seconds later: it must find the same folder
+            pinned = [*args, f"hydra.sweep.dir={_quoted(str(sweep_dir))}"]
             on_slurm = "SlurmLauncher" in str(master.hydra.launcher.get("_target_"))
             try:  # a job whose config Hydra cannot build fails the launch: merge what ran
                 with _watch_slurm() if on_slurm else contextlib.nullcontext():
-                    hydra.multirun(config_name=command, task_function=task, overrides=args)
+                    hydra.multirun(config_name=command, task_function=task, overrides=pinned)
             finally:
                 result = _merge(sweep_dir)
         except (HydraException, OmegaConfBaseException) as err:

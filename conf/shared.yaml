@@ -8,11 +8,9 @@ defaults:
   - sampling: uniform
   - algo: bc
   - env: composuite
+  - paths: default
+  - hydra: default
 
-data:
-  root: data          # dataset root: <data.root>/<dataset folder>/<Task>/data.hdf5
-paths:
-  runs: runs          # run directories: <paths.runs>/<dataset>/<sampling>[-<element>]/<algo>/seed_<n>/
 element: null         # held / restricted element for sampling=restricted|smallscale (e.g. IIWA)
 seed: 0               # experiment seed: split choice, initialisation and data sampling
 split_seed: ${seed}   # split list seed; as in the paper, the experiment seed picks it

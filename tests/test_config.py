@@ -202,3 +202,23 @@ def test_the_schema_knows_the_networks_activations() -> None:
     from compo_offline.networks.compositional import ACTIVATIONS as BUILT
 
     assert set(ACTIVATIONS) == set(BUILT)
+
+
+def test_the_paths_group_holds_the_data_and_run_folders() -> None:
+    assert compose("train", ["paths=default"]) == compose("train")
+    moved = compose("collect", ["data.root=/d", "paths.runs=/r"])
+    assert (moved.data.root, moved.paths.runs) == ("/d", "/r")
+    with pytest.raises(ConfigError, match="unknown paths 'cluster'; valid: default"):
+        compose("train", ["paths=cluster"])
+
+
+@pytest.mark.parametrize("command", ["collect", "train", "eval"])
+def test_hydra_folders_lie_below_paths_runs(command: str) -> None:
+    from hydra import compose as hydra_compose
+    from hydra import initialize_config_dir
+
+    with initialize_config_dir(config_dir=str(conf_dir()), job_name=command, version_base="1.3"):
+        cfg = hydra_compose(command, ["paths.runs=/r"], return_hydra_config=True)
+    sweep, run = str(cfg.hydra.sweep.dir), str(cfg.hydra.run.dir)
+    assert sweep.startswith(f"/r/sweeps/{command}/20") and run.startswith(f"/r/hydra/{command}/")
+    assert cfg.hydra.job.chdir is False

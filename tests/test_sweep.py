@@ -174,6 +174,20 @@ def test_a_preset_is_one_sweep_of_12_jobs(
     assert list(cwd.iterdir()) == []
 
 
+def test_the_sweep_folder_follows_paths_runs_whatever_its_characters(
+    tmp_path: Path, cwd: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    seen = no_run(monkeypatch)
+    runs = tmp_path / "it's a, runs=folder"
+    result = run_sweep("train", ["seed=0,1", f'paths.runs="{runs}"'])  # quoted as on a shell
+    assert len(seen) == 2 and not result.failed
+    assert result.sweep_dir.parent == runs / "sweeps" / "train"
+    assert sorted(p.name for p in result.sweep_dir.iterdir()) == [
+        "0", "1", "index.jsonl", "jobs", "multirun.yaml",
+    ]  # fmt: skip
+    assert list(cwd.iterdir()) == []
+
+
 def test_collection_shards_are_one_job_each(
     runner: CliRunner, tmp_path: Path, cwd: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
