@@ -55,7 +55,8 @@ def test_every_option_of_every_group_composes(group: str) -> None:
     "preset", ["debug=tiny", *(f"experiment={o}" for o in options("experiment"))]
 )
 def test_presets_compose_with_every_command(command: str, preset: str) -> None:
-    compose(command, [preset])
+    # restricted sweeps its elements; a single run names one
+    compose(command, [preset, *(["element=IIWA"] if preset == "experiment=restricted" else [])])
 
 
 # The commands each debug preset is for; elsewhere the schema rejects its keys.

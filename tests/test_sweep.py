@@ -140,27 +140,51 @@ def test_report_tabulates_an_evaluated_sweep(
     assert list(cwd.iterdir()) == []
 
 
-PRESETS = sorted(
-    p.stem for p in (conf_dir() / "experiment").glob("*.yaml") if "hydra:" in p.read_text()
+def sweep_params(preset: str) -> dict[str, list[str]]:
+    """The composed `hydra.sweeper.params` of a preset, each as its list of values."""
+    from hydra import compose as hydra_compose
+    from hydra import initialize_config_dir
+
+    with initialize_config_dir(config_dir=str(conf_dir()), version_base="1.3"):
+        cfg = hydra_compose("train", [f"experiment={preset}"], return_hydra_config=True)
+    return {str(k): str(v).split(",") for k, v in (cfg.hydra.sweeper.get("params") or {}).items()}
+
+
+PAPER = {"algo": ["bc", "iql", "cp_bc", "cp_iql"], "seed": ["0", "1", "2"]}
+
+
+@pytest.mark.parametrize(
+    ("preset", "own"),
+    [
+        ("paper_sweep", {}),
+        ("compositional_warmstart_expert", {}),
+        ("uniform", {"dataset": ["expert", "medium", "medium-replay", "warmstart"]}),
+        ("restricted", {"element": ["IIWA", "PickPlace", "Hollowbox", "ObjectWall"]}),
+    ],
 )
-
-
-@pytest.mark.parametrize("preset", PRESETS)
-def test_every_paper_preset_sweeps_4_algorithms_by_3_seeds(preset: str) -> None:
-    params = OmegaConf.load(conf_dir() / "experiment" / f"{preset}.yaml").hydra.sweeper.params
-    assert dict(params) == {"algo": "bc,iql,cp_bc,cp_iql", "seed": "0,1,2"}
-    family, _, element = preset.partition("_")
-    cfg = compose("train", [f"experiment={preset}", "algo=cp_iql", "seed=2"])
+def test_every_paper_preset_sweeps_4_algorithms_by_3_seeds(
+    preset: str, own: dict[str, list[str]]
+) -> None:
+    assert sweep_params(preset) == {**own, **PAPER}  # its own key varies slowest
+    extra = ["element=PickPlace"] if preset == "restricted" else []
+    cfg = compose("train", [f"experiment={preset}", "algo=cp_iql", "seed=2", *extra])
+    family = {"uniform": "uniform", "restricted": "restricted"}.get(preset, cfg.sampling.name)
     assert (cfg.sampling.name, cfg.network.name, cfg.seed) == (family, "compositional", 2)
-    if family == "restricted":
-        assert cfg.element == element
 
 
-def test_a_preset_is_one_sweep_of_12_jobs(
+def test_the_presets_with_a_sweep_are_these() -> None:
+    presets = [p.stem for p in (conf_dir() / "experiment").glob("*.yaml")]
+    assert sorted(p for p in presets if sweep_params(p)) == [
+        "compositional_warmstart_expert", "paper_sweep", "restricted", "uniform",
+    ]  # fmt: skip
+
+
+def test_a_preset_cell_is_one_sweep_of_12_jobs(
     tmp_path: Path, cwd: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     seen = no_run(monkeypatch)
-    result = run_sweep("train", ["experiment=restricted_IIWA", f"paths.runs={tmp_path}"])
+    overrides = ["experiment=restricted", "element=IIWA", f"paths.runs={tmp_path}"]
+    result = run_sweep("train", overrides)  # the command line's element wins over the list
     assert not result.failed and len(result.jobs) == 12
     assert sorted((c.algo.kind, c.network.name, c.seed) for c in seen) == sorted(
         (kind, network, seed)
@@ -172,6 +196,21 @@ def test_a_preset_is_one_sweep_of_12_jobs(
     assert len({job["output"] for job in result.jobs}) == 12
     assert result.index == result.sweep_dir / "index.jsonl"
     assert list(cwd.iterdir()) == []
+
+
+def test_a_folded_preset_sweeps_its_table_block_by_block(
+    tmp_path: Path, cwd: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    seen = no_run(monkeypatch)
+    overrides = ["experiment=uniform", "algo=bc", "seed=0", f"paths.runs={tmp_path}"]
+    result = run_sweep("train", overrides)
+    assert not result.failed
+    assert [(c.dataset.name, c.dataset.folder, c.sampling.name) for c in seen] == [
+        ("expert", "expert", "uniform"),
+        ("medium", "medium", "uniform"),
+        ("medium-replay", "medium-replay-subsampled", "uniform"),
+        ("warmstart", "warmstart", "uniform"),
+    ]
 
 
 def test_the_sweep_folder_follows_paths_runs_whatever_its_characters(

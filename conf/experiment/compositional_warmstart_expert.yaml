@@ -4,9 +4,4 @@
 # × seeds 0-2 (12 jobs).
 defaults:
   - compositional_warmstart
-
-hydra:
-  sweeper:
-    params:
-      algo: bc,iql,cp_bc,cp_iql
-      seed: 0,1,2
+  - paper_sweep
