@@ -292,6 +292,7 @@ def compose(command: str, overrides: Sequence[str] = ()) -> DictConfig:
     """Compose, type-check and validate the config of `command` with Hydra `overrides`."""
     if command not in COMMANDS:
         raise ConfigError(f"no config for command {command!r}; valid: {', '.join(COMMANDS)}")
+    check_debug(command, overrides)
     return typed_config(command, _hydra_compose(command, list(overrides)))
 
 
@@ -475,6 +476,57 @@ def validate(cfg: DictConfig, command: str) -> None:
                 f"network.modules must be exactly {', '.join(COMPOSITIONAL_CHAIN)}; "
                 f"got {', '.join(sorted(modules))}"
             )
+
+
+# --- debug presets ------------------------------------------------------------------------------
+
+_DEBUG_GROUP: Final = "debug"
+
+
+def debug_options(command: str) -> list[str]:
+    """The `debug=` presets that apply to `command`: those setting only keys its config has.
+
+    Every command's defaults offer the group, but `smoke` sizes a collection (tasks,
+    transitions_per_task): elsewhere its keys would be unknown, so it is not offered there.
+    """
+    base = _hydra_compose(command, [])
+    return [name for name, keys in _debug_presets().items() if not _absent_keys(base, keys)]
+
+
+def check_debug(command: str, overrides: Sequence[str]) -> None:
+    """One line for a `debug=` preset that does not apply to `command`, naming those that do."""
+    presets = _debug_presets()
+    for override in overrides:
+        key, _, name = override.partition("=")
+        if key.lstrip("+") != _DEBUG_GROUP or name not in presets:
+            continue  # another key, or no such preset: Hydra names the valid ones
+        absent = _absent_keys(_hydra_compose(command, []), presets[name])
+        if absent:
+            valid = ", ".join(debug_options(command)) or "none"
+            raise ConfigError(
+                f"debug={name} does not apply to compo {command}: it sets {', '.join(absent)}, "
+                f"which compo {command} does not have; debug presets here: {valid}"
+            )
+
+
+def _debug_presets() -> dict[str, list[str]]:
+    """Each debug preset's dotted leaf keys (a preset is `# @package _global_` overrides)."""
+    presets = {}
+    for path in sorted((conf_dir() / _DEBUG_GROUP).glob("*.yaml")):
+        node = OmegaConf.load(path)
+        assert isinstance(node, DictConfig)
+        presets[path.stem] = _leaf_keys({k: v for k, v in node.items() if k != "defaults"})
+    return presets
+
+
+def _leaf_keys(node: Any, prefix: str = "") -> list[str]:
+    if isinstance(node, dict | DictConfig) and node:
+        return [leaf for k, v in node.items() for leaf in _leaf_keys(v, f"{prefix}{k}.")]
+    return [prefix.rstrip(".")]
+
+
+def _absent_keys(base: DictConfig, keys: list[str]) -> list[str]:
+    return [k for k in keys if OmegaConf.select(base, k, default=_ABSENT) is _ABSENT]
 
 
 # --- value ranges -------------------------------------------------------------------------------

@@ -37,7 +37,7 @@ from typing import Any, Final
 
 from omegaconf import DictConfig
 
-from compo_offline.config import ConfigError, typed_config, unknown_key
+from compo_offline.config import ConfigError, check_debug, typed_config, unknown_key
 from compo_offline.errors import UserError
 from compo_offline.io import atomic_write_text
 from compo_offline.resources import conf_dir
@@ -325,6 +325,7 @@ def run_sweep(command: str, overrides: list[str], *, resume: bool = False) -> Sw
     for override in overrides:
         if "=" not in override and not override.startswith("~"):
             raise ConfigError(f"not an override: {override!r}; write key=value, e.g. seed=0,1")
+    check_debug(command, overrides)
     args = [*overrides, "hydra.mode=MULTIRUN"]
     task = functools.partial(_job, command, resume)
     if GlobalHydra.instance().is_initialized():

@@ -59,7 +59,7 @@ def test_presets_compose_with_every_command(command: str, preset: str) -> None:
     compose(command, [preset, *(["element=IIWA"] if preset == "experiment=restricted" else [])])
 
 
-# The commands each debug preset is for; elsewhere the schema rejects its keys.
+# The commands each debug preset is for; the others are not offered it.
 DEBUG_TARGETS = {"tiny": COMMANDS, "smoke": ("collect",)}
 
 
@@ -69,8 +69,28 @@ def test_debug_presets_only_override_existing_keys(preset: str) -> None:
         if command in DEBUG_TARGETS[preset]:
             assert key_paths(compose(command, [f"debug={preset}"])) == key_paths(compose(command))
         else:
-            with pytest.raises(ConfigError, match="unknown config key"):
+            with pytest.raises(ConfigError) as err:
                 compose(command, [f"debug={preset}"])
+            assert str(err.value).startswith(f"debug={preset} does not apply to compo {command}")
+
+
+@pytest.mark.parametrize("command", COMMANDS)
+def test_each_command_is_offered_the_debug_presets_that_apply(command: str) -> None:
+    from compo_offline.config import debug_options
+
+    offered = [p for p, targets in DEBUG_TARGETS.items() if command in targets]
+    assert debug_options(command) == sorted(offered)
+
+
+def test_a_debug_preset_that_does_not_apply_names_what_it_sets_and_those_that_do() -> None:
+    with pytest.raises(ConfigError) as err:
+        compose("train", ["debug=smoke"])
+    assert str(err.value) == (
+        "debug=smoke does not apply to compo train: it sets tasks, transitions_per_task, which "
+        "compo train does not have; debug presets here: tiny"
+    )
+    with pytest.raises(ConfigError, match="unknown debug 'huge'; valid: smoke, tiny"):
+        compose("train", ["debug=huge"])
 
 
 @pytest.mark.parametrize("algo", options("algo"))

@@ -269,6 +269,7 @@ def test_shorthand_options_become_sweep_overrides(
         (["seed=0,1", "train.steps=0"], "error: job 0 (seed=0): train.steps=0 is out of range"),
         (["seed=0,-1"], "error: job 1 (seed=-1): seed must be >= 0"),
         (["seed=glob(*)"], "error: the sweep seed=glob(*) expands to no job"),
+        (["debug=smoke"], "error: debug=smoke does not apply to compo train: it sets tasks"),
     ],
 )  # fmt: skip
 def test_bad_sweep_values_are_one_line_before_any_job_starts(
