@@ -12,6 +12,7 @@ from typing import Annotated, Any, TypeVar
 
 import typer
 
+from compo_offline import datasets
 from compo_offline.errors import ReportedError, UserError
 
 app = typer.Typer(
@@ -38,7 +39,10 @@ Multirun = Annotated[
     ),
 ]
 DatasetOpt = Annotated[
-    str | None, typer.Option("--dataset", help="Same as dataset=...", show_default=False)
+    str | None,
+    typer.Option(
+        "--dataset", help=f"Same as dataset=... ({', '.join(datasets.NAMES)}).", show_default=False
+    ),
 ]
 SamplingOpt = Annotated[
     str | None, typer.Option("--sampling", help="Same as sampling=...", show_default=False)
@@ -151,7 +155,10 @@ def split(
         typer.echo(str(written))
 
 
-@app.command()
+@app.command(
+    help=f"Collect a dataset with its behaviour agent: {datasets.help_line(collectable=True)}.",
+    short_help="Collect a dataset: " + ", ".join(datasets.collected_by()) + ".",
+)
 @_user_errors
 def collect(
     overrides: Overrides = None,
@@ -159,7 +166,7 @@ def collect(
     seed: SeedOpt = None,
     multirun: Multirun = False,
 ) -> None:
-    """Collect expert, medium, medium-replay (multi-task PPO), warmstart (SAC) or scripted data."""
+    """Collect a dataset (the help text lists them from compo_offline.datasets)."""
     from compo_offline.collect import run_collect
     from compo_offline.config import compose
 
@@ -359,7 +366,7 @@ def parse_task_selection(args: list[str] | None) -> list[str] | None:
 def data_export(
     root: DataPath,
     dataset: Annotated[
-        str, typer.Option("--dataset", help="expert, medium, warmstart, random, medium-replay.")
+        str, typer.Option("--dataset", help=", ".join(datasets.NAMES) + " (or a folder name).")
     ],
     fmt: Annotated[str, typer.Option("--format", help="minari or npz.")],
     out: Annotated[str, typer.Option("--out", help="The .npz file, or the Minari datasets root.")],

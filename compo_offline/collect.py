@@ -28,6 +28,7 @@ from typing import Any, Final
 
 import numpy as np
 
+from compo_offline.datasets import collected_by
 from compo_offline.errors import ReportedError, UserError
 from compo_offline.io import DiskFull, check_free_space
 from compo_offline.procs import describe_exit
@@ -35,13 +36,7 @@ from compo_offline.splits import load_task_list
 from compo_offline.tasks import ACTION_DIM, OBS_DIM, Task, all_tasks, parse_tasks
 
 BYTES_PER_ROW: Final = 400  # ~0.4 GB per 1M rows while writing (raw parts + the assembled file)
-COLLECTORS: Final = {
-    "warmstart": "sac",
-    "expert": "ppo",
-    "medium": "ppo",
-    "medium-replay": "ppo",
-    "scripted": "scripted",
-}
+COLLECTORS: Final = collected_by()  # dataset -> behaviour kind (compo_offline.datasets)
 PER_TASK: Final = ("warmstart", "scripted")  # datasets whose tasks are collected independently
 SCRIPTED_POOL: Final = 16  # tasks stepped together (and writers open at once) by the expert
 ACTIONS: Final = "the expert's, plus N(0, noise²) per entry, clipped to [-1, 1] as executed"

@@ -43,8 +43,8 @@ class RunPaths:
 
 @dataclass
 class DatasetConfig:
-    name: str = "expert"  # dataset type: expert, medium, warmstart, medium-replay, random
-    folder: str = "expert"  # folder below data.root
+    name: str = "expert"  # a dataset of compo_offline/datasets.py: expert, medium, warmstart...
+    folder: str | None = None  # below data.root: set from the dataset table, never given
 
 
 @dataclass
@@ -303,8 +303,24 @@ def typed_config(command: str, raw: DictConfig) -> DictConfig:
         with open_dict(raw):
             del raw["hydra"]
     cfg = _typed(command, raw)
+    _set_dataset_folder(cfg)
     validate(cfg, command)
     return cfg
+
+
+def _set_dataset_folder(cfg: DictConfig) -> None:
+    """`dataset.folder` from the dataset table: the YAML names the dataset, the table its folder."""
+    from compo_offline.datasets import NAMES, find_dataset
+
+    found = find_dataset(cfg.dataset.name)
+    if found is None or found.name != cfg.dataset.name:
+        raise ConfigError(f"dataset.name={cfg.dataset.name!r}; valid: {', '.join(NAMES)}")
+    if cfg.dataset.folder not in (None, found.folder):
+        raise ConfigError(
+            f"dataset.folder={cfg.dataset.folder!r}: the folder of dataset {found.name} is "
+            f"{found.folder}; choose the data with dataset= and data.root="
+        )
+    cfg.dataset.folder = found.folder
 
 
 def launcher_yaml(command: str, overrides: Sequence[str] = ()) -> str:
@@ -515,12 +531,14 @@ def _debug_presets() -> dict[str, list[str]]:
     for path in sorted((conf_dir() / _DEBUG_GROUP).glob("*.yaml")):
         node = OmegaConf.load(path)
         assert isinstance(node, DictConfig)
-        presets[path.stem] = _leaf_keys({k: v for k, v in node.items() if k != "defaults"})
+        plain = OmegaConf.to_container(node)
+        assert isinstance(plain, dict)
+        presets[path.stem] = _leaf_keys({k: v for k, v in plain.items() if k != "defaults"})
     return presets
 
 
 def _leaf_keys(node: Any, prefix: str = "") -> list[str]:
-    if isinstance(node, dict | DictConfig) and node:
+    if isinstance(node, dict) and node:
         return [leaf for k, v in node.items() for leaf in _leaf_keys(v, f"{prefix}{k}.")]
     return [prefix.rstrip(".")]
 

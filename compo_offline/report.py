@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 from omegaconf import OmegaConf
 
+from compo_offline.datasets import NAMES as DATASETS
 from compo_offline.errors import UserError
 from compo_offline.io import atomic_write_text
 from compo_offline.runs import CONFIG, EPISODES, EVAL_DIR, SETTINGS, train_runs
@@ -35,7 +36,6 @@ from compo_offline.tasks import ELEMENTS, Task
 METRICS = ("train_return", "test_return", "train_success", "test_success")
 HEADERS = ("Train Return", "Test Return", "Train Success", "Test Success")
 ALGO_NAMES = {"bc": "BC", "iql": "IQL", "cp_bc": "CP-BC", "cp_iql": "CP-IQL"}
-DATASET_ORDER = ("expert", "medium", "medium-replay", "warmstart", "random")
 SAMPLING_ORDER = ("uniform", "compositional", "restricted", "smallscale", "custom")
 CAPTION = (
     "Mean ± std over seeds (population std, ddof=0). Train: train and expert tasks; "
@@ -181,7 +181,7 @@ def _row_key(key: tuple[str, str, str]) -> tuple[Any, ...]:
     dataset, sampling, algo = key
     family = sampling.partition("-")[0]
     return (
-        _order(DATASET_ORDER, dataset),
+        _order(DATASETS, dataset),
         _order(SAMPLING_ORDER, family),
         sampling,
         _order(tuple(ALGO_NAMES), algo),

@@ -3,9 +3,10 @@
 Written: `<root>/<dataset>/<Robot>_<Object>_<Obstacle>_<Objective>/data.hdf5` with the canonical
 dataset names. Read as well: the per-robot archives
 `<root>/<dataset>-<robot lower>-offline-comp-data/<Task>/data.hdf5`, the folder spelling
-`<Task>.hdf5/data.hdf5` of the paper's code, and the aliases `medium-replay` and
-`med-replay-subs` of `medium-replay-subsampled`. `random` (2023 release) and `warmstart` (2024
-release) are different datasets.
+`<Task>.hdf5/data.hdf5` of the paper's code, and the other spellings of a dataset's folder
+(`medium-replay` and `med-replay-subs` of `medium-replay-subsampled`; the table is
+`compo_offline.datasets`). `random` (2023 release) and `warmstart` (2024 release) are different
+datasets.
 """
 
 from __future__ import annotations
@@ -16,33 +17,27 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Final
 
+from compo_offline import datasets
 from compo_offline.data.format import DATA_FILE, DatasetError
 from compo_offline.tasks import ROBOTS, Task, UnknownNameError
 
-# The published datasets, then this project's own (the scripted expert's episodes).
-DATASETS: Final = (
-    "expert", "medium", "warmstart", "random", "medium-replay-subsampled", "scripted",
-)  # fmt: skip
-DATASET_ALIASES: Final = {
-    "medium-replay": "medium-replay-subsampled",
-    "med-replay-subs": "medium-replay-subsampled",
-}
+DATASETS: Final = tuple(d.folder for d in datasets.DATASETS)  # the canonical folder names
 ARCHIVE_SUFFIX: Final = "-offline-comp-data"
 _TASK_FOLDER_SUFFIX: Final = ".hdf5"
 
 
 def canonical_dataset(name: str) -> str:
-    """The canonical folder name of a dataset name or alias."""
-    if name in DATASETS:
-        return name
-    if name in DATASET_ALIASES:
-        return DATASET_ALIASES[name]
-    aliases = ", ".join(f"{a} (= {c})" for a, c in DATASET_ALIASES.items())
-    raise DatasetError(f"unknown dataset {name!r}; valid: {', '.join(DATASETS)}, {aliases}")
+    """The canonical folder name of a dataset name, folder or alias."""
+    return _dataset(name).folder
 
 
-def _spellings(dataset: str) -> list[str]:
-    return [dataset, *(a for a, c in DATASET_ALIASES.items() if c == dataset)]
+def _dataset(name: str) -> datasets.Dataset:
+    found = datasets.find_dataset(name)
+    if found is None:
+        others = [(s, d.folder) for d in datasets.DATASETS for s in datasets.spellings(d)[1:]]
+        aliases = ", ".join(f"{spelling} (= {folder})" for spelling, folder in others)
+        raise DatasetError(f"unknown dataset {name!r}; valid: {', '.join(DATASETS)}, {aliases}")
+    return found
 
 
 def task_dir(root: str | os.PathLike[str], dataset: str, task: Task) -> Path:
@@ -54,7 +49,7 @@ def candidate_files(root: str | os.PathLike[str], dataset: str, task: Task) -> l
     """Every path under which `task` of `dataset` may be stored, the written layout first."""
     base = Path(root)
     files = []
-    for spelling in _spellings(canonical_dataset(dataset)):
+    for spelling in datasets.spellings(_dataset(dataset)):
         for folder in (spelling, f"{spelling}-{task.robot.lower()}{ARCHIVE_SUFFIX}"):
             for name in (task.name, task.name + _TASK_FOLDER_SUFFIX):
                 files.append(base / folder / name / DATA_FILE)

@@ -1,2 +1,1 @@
 name: expert
-folder: expert

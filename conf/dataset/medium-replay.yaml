@@ -1,3 +1,2 @@
 # Transitions seen by the PPO agent until 30% success, subsampled to the per-task budget.
 name: medium-replay
-folder: medium-replay-subsampled

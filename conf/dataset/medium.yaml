@@ -1,2 +1,1 @@
 name: medium
-folder: medium

@@ -3,4 +3,3 @@ defaults:
   - override /behaviour@_global_.behaviour: scripted
 
 name: scripted
-folder: scripted

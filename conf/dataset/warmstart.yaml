@@ -3,4 +3,3 @@ defaults:
   - override /behaviour@_global_.behaviour: sac
 
 name: warmstart
-folder: warmstart

@@ -65,8 +65,8 @@ def test_unknown_dataset_names_the_valid_ones() -> None:
     with pytest.raises(DatasetError) as err:
         canonical_dataset("medium_replay")
     assert str(err.value) == (
-        "unknown dataset 'medium_replay'; valid: expert, medium, warmstart, random, "
-        "medium-replay-subsampled, scripted, medium-replay (= medium-replay-subsampled), "
+        "unknown dataset 'medium_replay'; valid: expert, medium, medium-replay-subsampled, "
+        "warmstart, random, scripted, medium-replay (= medium-replay-subsampled), "
         "med-replay-subs (= medium-replay-subsampled)"
     )
 
