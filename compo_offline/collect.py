@@ -32,7 +32,7 @@ from compo_offline.datasets import collected_by
 from compo_offline.errors import ReportedError, UserError
 from compo_offline.io import DiskFull, check_free_space
 from compo_offline.procs import describe_exit
-from compo_offline.splits import load_task_list
+from compo_offline.splits import load_task_list, resolve_split
 from compo_offline.tasks import ACTION_DIM, OBS_DIM, Task, all_tasks, parse_tasks
 
 BYTES_PER_ROW: Final = 400  # ~0.4 GB per 1M rows while writing (raw parts + the assembled file)
@@ -100,13 +100,23 @@ class _Recorder:
         self.rows = {k: [] for k in _KEYS}
 
 
-def resolve_tasks(spec: Any) -> list[Task]:
-    """`tasks=`: `all`, a list of task names, or a split file (every task it lists)."""
+SPLIT_GROUPS: Final = ("train", "test")  # tasks= a group of the configured split
+
+
+def resolve_tasks(spec: Any, cfg: Any = None) -> list[Task]:
+    """`tasks=`: `all`, a list of task names, a split file (every task it lists), or `train` /
+    `test`: those tasks of the split `cfg` names (split=, or sampling × element × split_seed)."""
     if spec == "all":
         return all_tasks()
+    if spec in SPLIT_GROUPS:
+        if cfg is None:
+            raise CollectionError(f"tasks={spec} needs a config naming a split")
+        return list(getattr(resolve_split(cfg), spec))
     if isinstance(spec, str):
         if not Path(spec).is_file():
-            raise CollectionError(f"tasks={spec!r}: not 'all', a list [A,B] or a split file")
+            raise CollectionError(
+                f"tasks={spec!r}: not 'all', 'train', 'test', a list [A,B] or a split file"
+            )
         split = load_task_list(spec)
         return list(dict.fromkeys([*split.train, *split.test]))
     tasks = parse_tasks(list(spec))
@@ -423,7 +433,7 @@ def run_collect(cfg: Any, *, progress: bool = True) -> list[Path]:
         raise CollectionError(
             "behaviour.checkpoint is not supported for warmstart: SAC data is its own training"
         )
-    tasks = shard_tasks(resolve_tasks(cfg.tasks), int(cfg.shard), int(cfg.shards))
+    tasks = shard_tasks(resolve_tasks(cfg.tasks, cfg), int(cfg.shard), int(cfg.shards))
     if cfg.shards > 1 and dataset not in PER_TASK and cfg.behaviour.checkpoint is None:
         raise CollectionError(
             f"shards={cfg.shards} for dataset={dataset} needs behaviour.checkpoint=<PPO run>: "

@@ -368,17 +368,18 @@ def run_eval(cfg: Any, *, progress: bool = True) -> EvalResult:
 def _run_scripted_eval(cfg: Any, progress: bool) -> EvalResult:
     """policy=scripted: the scripted expert on `tasks=` (a split file keeps its groups)."""
     from compo_offline.behaviour.scripted import ScriptedExpert
-    from compo_offline.collect import resolve_tasks
+    from compo_offline.collect import SPLIT_GROUPS, resolve_tasks
 
     if cfg.run is not None:
         raise EvalError("policy=scripted evaluates the scripted expert, not a run: drop run=")
     if cfg.tasks is None:
-        raise EvalError("policy=scripted needs tasks=: all, [A,B,...] or a split file")
+        raise EvalError("policy=scripted needs tasks=: all, train, test, [A,B,...] or a split file")
     spec = cfg.tasks
     if isinstance(spec, str) and spec != "all" and Path(spec).is_file():
         groups = task_groups(load_task_list(spec))
     else:
-        groups = [(t, "tasks") for t in resolve_tasks(spec)]
+        group = spec if spec in SPLIT_GROUPS else "tasks"
+        groups = [(t, group) for t in resolve_tasks(spec, cfg)]
     tasks = [t for t, _ in groups]
     noise, seed = float(cfg.behaviour.noise), int(cfg.eval.seed)
     ScriptedExpert(tasks[:1], noise=noise)  # bad settings fail before any file is written

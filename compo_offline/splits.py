@@ -29,7 +29,7 @@ from typing import Any, Final
 
 from compo_offline.errors import UserError
 from compo_offline.io import atomic_write_text
-from compo_offline.resources import published_splits_dir
+from compo_offline.resources import published_splits_dir, splits_dir
 from compo_offline.tasks import (
     AXES,
     ELEMENT_AXIS,
@@ -487,3 +487,11 @@ def run_split(cfg: Any) -> list[Path]:
     seeds = DEFAULT_SEEDS if cfg.seed is None else (cfg.seed,)
     elements = ELEMENTS if cfg.element is None else (cfg.element,)
     return write_splits(cfg.out, families, seeds, elements, cfg.layout)
+
+
+def resolve_split(cfg: Any) -> Split:
+    """The task lists a config names: `split=`, else the committed list of sampling × split_seed."""
+    if cfg.split is not None:
+        return load_task_list(split_source(cfg.split)[0])
+    family = canonical_family(cfg.sampling.name)
+    return load_task_list(find_split_file(splits_dir(), family, cfg.split_seed, cfg.element))

@@ -38,7 +38,6 @@ from compo_offline.algos import TensorBatch, build_algorithm
 from compo_offline.config import differences, to_yaml
 from compo_offline.errors import UserError
 from compo_offline.io import FolderLock, atomic_write_text, write_errors_reported
-from compo_offline.resources import splits_dir
 from compo_offline.runs import (
     CHECKPOINT,
     CONFIG,
@@ -54,13 +53,7 @@ from compo_offline.runs import (
     save_policy,
     save_torch,
 )
-from compo_offline.splits import (
-    Split,
-    canonical_family,
-    find_split_file,
-    load_task_list,
-    split_source,
-)
+from compo_offline.splits import Split, resolve_split
 from compo_offline.tasks import ACTION_DIM, OBS_DIM, Task
 from compo_offline.threads import use_threads
 
@@ -90,14 +83,6 @@ class TrainResult:
 
 
 # --- split and data -------------------------------------------------------------------------
-
-
-def resolve_split(cfg: Any) -> Split:
-    """The task lists of the run: `split=`, else the committed list of sampling × split_seed."""
-    if cfg.split is not None:
-        return load_task_list(split_source(cfg.split)[0])
-    family = canonical_family(cfg.sampling.name)
-    return load_task_list(find_split_file(splits_dir(), family, cfg.split_seed, cfg.element))
 
 
 def missing_data_message(missing: dict[Task, str], total: int, root: str) -> str:

@@ -8,7 +8,7 @@ defaults:
   - debug: null
 
 run: null                  # run directory; null: the one the other overrides name (as compo train)
-tasks: null                # policy=scripted: all | [IIWA_Box_None_Push, ...] | a split file
+tasks: null                # policy=scripted: all | [IIWA_Box_None_Push, ...] | a split file | train | test
 episodes: 1                # episodes per task (the paper: 1; the paper's code: 10)
 video: false               # a GIF of episode 0 per task in <run>/eval/videos/ (needs MUJOCO_GL)
 eval:

@@ -26,7 +26,8 @@ from compo_offline.collect import run_collect
 from compo_offline.config import compose
 from compo_offline.evaluate import run_eval
 from compo_offline.report import markdown_table, run_report
-from compo_offline.train import CHECKPOINT, resolve_split, run_dir, run_train
+from compo_offline.runs import CHECKPOINT, run_dir
+from compo_offline.train import resolve_split, run_train
 
 
 def cpu_seconds() -> float:

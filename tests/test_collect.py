@@ -12,6 +12,7 @@ from compo_offline.collect import CollectionError, resolve_tasks, run_collect, s
 from compo_offline.config import compose
 from compo_offline.data import DatasetWriter, verify_path
 from compo_offline.io import DiskFull
+from compo_offline.splits import generate_split
 from compo_offline.tasks import Task, all_tasks
 
 pytestmark = pytest.mark.sim
@@ -67,8 +68,10 @@ def test_task_lists_and_refusals(tmp_path: Path) -> None:
     assert resolve_tasks("all") == all_tasks()
     with pytest.raises(CollectionError, match=r"^tasks given more than once: IIWA_Box_None_Push$"):
         resolve_tasks(["IIWA_Box_None_Push", "Jaco_Box_None_Push", "IIWA_Box_None_Push"])
-    with pytest.raises(CollectionError, match="not 'all', a list"):
+    with pytest.raises(CollectionError, match="not 'all', 'train', 'test', a list"):
         resolve_tasks("nowhere.json")
+    with pytest.raises(CollectionError, match=r"^tasks=train needs a config naming a split$"):
+        resolve_tasks("train")
     with pytest.raises(CollectionError, match="dataset=random has no behaviour agent here"):
         run_collect(compose("collect", ["dataset=random"]), progress=False)
     with pytest.raises(DiskFull, match="not enough free disk"):
@@ -84,3 +87,10 @@ def test_shards_split_the_task_list_into_disjoint_jobs() -> None:
         shard_tasks(tasks, 3, 3)
     with pytest.raises(CollectionError, match=r"needs behaviour\.checkpoint"):
         run_collect(compose("collect", ["dataset=expert", "shards=2"]), progress=False)
+
+
+def test_tasks_train_and_test_name_the_configured_split() -> None:
+    cfg = compose("collect", ["sampling=smallscale", "element=Box", "split_seed=3"])
+    split = generate_split("smallscale", 3, "Box")
+    assert resolve_tasks("train", cfg) == list(split.train)
+    assert resolve_tasks("test", cfg) == list(split.test)

@@ -70,6 +70,23 @@ def test_a_joblib_sweep_writes_every_run_directory_and_the_index(
     assert list(cwd.iterdir()) == []
 
 
+def test_the_mini_paper_is_12_jobs_on_one_split(
+    tmp_path: Path, cwd: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    seen = no_run(monkeypatch)
+    result = run_sweep("train", ["experiment=mini_paper", f"paths.runs={tmp_path}"])
+    assert not result.failed and len(result.jobs) == 12
+    assert {(c.dataset.name, c.sampling.name, c.element, c.split_seed) for c in seen} == {
+        ("scripted", "smallscale", "Box", 0)
+    }
+    assert sorted((c.algo.kind, c.network.name, c.seed) for c in seen) == sorted(
+        (kind, network, seed)
+        for kind in ("bc", "iql")
+        for network in ("mlp", "compositional")
+        for seed in range(3)
+    )
+
+
 def test_a_submitit_local_sweep_runs_to_completion(
     runner: CliRunner, data_root: Path, split_file: Path, tmp_path: Path, cwd: Path
 ) -> None:
@@ -175,7 +192,7 @@ def test_every_paper_preset_sweeps_4_algorithms_by_3_seeds(
 def test_the_presets_with_a_sweep_are_these() -> None:
     presets = [p.stem for p in (conf_dir() / "experiment").glob("*.yaml")]
     assert sorted(p for p in presets if sweep_params(p)) == [
-        "compositional_warmstart_expert", "paper_sweep", "restricted", "uniform",
+        "compositional_warmstart_expert", "mini_paper", "paper_sweep", "restricted", "uniform",
     ]  # fmt: skip
 
 

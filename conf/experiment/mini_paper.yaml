@@ -4,11 +4,12 @@
 # BC, IQL, CP-BC and CP-IQL × seeds 0-2 (12 jobs), with smaller batches and fewer updates than
 # the paper so that the whole table fits a 2-core workstation (scripts/bench_mini_paper.py runs
 # every stage):
-#   compo collect --dataset scripted experiment=mini_paper tasks=train transitions_per_task=20000
+#   compo collect --dataset scripted experiment=mini_paper tasks=train transitions_per_task=10000
 #   compo train -m experiment=mini_paper train.batch_per_task=32
 #   compo eval -m experiment=mini_paper episodes=2
 #   compo report
 defaults:
+  - paper_sweep
   - override /dataset: scripted
   - override /sampling: smallscale
 
@@ -18,9 +19,3 @@ behaviour:
   noise: 0.1        # the scripted expert's action noise, for diverse data
 algo:
   steps: 10000      # updates per agent (the paper: 300,000)
-
-hydra:
-  sweeper:
-    params:
-      algo: bc,iql,cp_bc,cp_iql
-      seed: 0,1,2
