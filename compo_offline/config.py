@@ -54,31 +54,6 @@ class SamplingConfig:
 
 
 @dataclass
-class BCConfig:
-    kind: str = "bc"
-    learning_rate: float = 1e-3
-    adam_betas: list[float] = field(default_factory=lambda: [0.9, 0.999])
-    adam_eps: float = 1e-8
-    steps: int = 50_000  # gradient updates
-
-
-@dataclass
-class IQLConfig:
-    kind: str = "iql"
-    actor_learning_rate: float = 3e-4
-    critic_learning_rate: float = 3e-4  # also the value function's
-    adam_betas: list[float] = field(default_factory=lambda: [0.9, 0.999])
-    adam_eps: float = 1e-8
-    gamma: float = 0.99
-    tau: float = 0.005  # soft target update rate
-    n_critics: int = 2
-    expectile: float = 0.7
-    weight_temp: float = 3.0  # advantage weight exp(weight_temp * A)
-    max_weight: float = 100.0  # clip of the advantage weight
-    steps: int = 300_000  # gradient updates
-
-
-@dataclass
 class MLPNetworkConfig:
     name: str = "mlp"
     hidden_sizes: list[int] = field(default_factory=lambda: [256, 256])
@@ -275,12 +250,40 @@ SCHEMAS: Final[dict[str, type[SharedConfig]]] = {
     "demo": DemoConfig,
 }
 
-# Group nodes whose schema depends on the chosen option: key -> (discriminator, options).
+# Group nodes whose schema depends on the chosen option: key -> (discriminator, options). The
+# `algo` options are the registered algorithms' config dataclasses (`algo_schemas`).
 OPTION_SCHEMAS: Final[dict[str, tuple[str, dict[str, type]]]] = {
-    "algo": ("kind", {"bc": BCConfig, "iql": IQLConfig}),
     "network": ("name", {"mlp": MLPNetworkConfig, "compositional": CompositionalNetworkConfig}),
     "behaviour": ("kind", {"ppo": PPOConfig, "sac": SACConfig, "scripted": ScriptedConfig}),
 }
+
+# The commands whose config reads `algo`: only these import the algorithms (and torch) to type it;
+# elsewhere (`compo split` must start without torch) the node stays empty.
+ALGO_COMMANDS: Final = ("train", "eval")
+ALGO_SCHEMA_GROUP: Final = "schema/algo"  # conf/algo/<name>.yaml: optional /schema/algo@_here_
+
+
+def algo_schemas() -> dict[str, type]:
+    """The config dataclass of every registered algorithm, by `algo.kind`."""
+    from compo_offline.algos import algorithms
+
+    return {name: spec.config for name, spec in algorithms().items()}
+
+
+def register_schemas(command: str) -> None:
+    """Put the algorithms' dataclasses in Hydra's ConfigStore when `command` reads `algo`.
+
+    Each conf/algo YAML extends its dataclass through its defaults list, so every default is
+    written once, in the dataclass, and `algo.<key>=` overrides find their keys while composing.
+    """
+    if command not in ALGO_COMMANDS:
+        return
+    from hydra.core.config_store import ConfigStore
+
+    store = ConfigStore.instance()
+    for name, schema in algo_schemas().items():
+        store.store(group=ALGO_SCHEMA_GROUP, name=name, node=schema)
+
 
 _DEVICE = re.compile(r"^(auto|cpu|cuda(:\d+)?|mps)$")
 
@@ -325,6 +328,7 @@ def _hydra_compose(command: str, overrides: list[str], *, with_hydra: bool = Fal
             raise ConfigError(f"not an override: {override!r}; write key=value, e.g. seed=3")
     if GlobalHydra.instance().is_initialized():
         GlobalHydra.instance().clear()
+    register_schemas(command)
     try:
         with initialize_config_dir(config_dir=str(conf_dir()), version_base="1.3"):
             return hydra_compose(
@@ -399,7 +403,12 @@ def _one_line(message: str) -> str:
 
 def _typed(command: str, raw: DictConfig) -> DictConfig:
     schema = OmegaConf.structured(SCHEMAS[command])
-    for key, (discriminator, options) in OPTION_SCHEMAS.items():
+    # As plain data: a `+algo.<typo>=` that Hydra forced into a schema node must fail the merge.
+    raw = OmegaConf.create(OmegaConf.to_container(raw, resolve=False))
+    option_schemas = dict(OPTION_SCHEMAS)
+    if command in ALGO_COMMANDS:
+        option_schemas["algo"] = ("kind", algo_schemas())
+    for key, (discriminator, options) in option_schemas.items():
         node = raw.get(key)
         if node is None:
             continue
