@@ -36,7 +36,7 @@ from typing import Any, Final
 
 from omegaconf import DictConfig
 
-from compo_offline.config import ConfigError, typed_config, unknown_key
+from compo_offline.config import ConfigError, register_schemas, typed_config, unknown_key
 from compo_offline.errors import UserError
 from compo_offline.io import atomic_write_text
 from compo_offline.resources import conf_dir
@@ -328,6 +328,7 @@ def run_sweep(command: str, overrides: list[str], *, resume: bool = False) -> Sw
     task = functools.partial(_job, command, resume)
     if GlobalHydra.instance().is_initialized():
         GlobalHydra.instance().clear()
+    register_schemas(command)
     with initialize_config_dir(config_dir=str(conf_dir()), job_name=command, version_base="1.3"):
         hydra = GlobalHydra.instance().hydra
         assert hydra is not None

@@ -95,7 +95,7 @@ class AgentBase:
     """`actor`, `act`, `state_dict` and `load_state_dict` from two class attributes.
 
     `policy` is the head whose `forward` is the deterministic action; `checkpointed` names the
-    attributes a checkpoint holds (modules, optimisers, and int counters).
+    attributes a checkpoint holds (modules, optimisers, and plain int or float values).
     """
 
     policy: nn.Module
@@ -119,14 +119,14 @@ class AgentBase:
         """Restore what `state_dict` saved."""
         for name in self.checkpointed:
             current = getattr(self, name)
-            if isinstance(current, int):
-                setattr(self, name, int(state[name]))
+            if isinstance(current, int | float):
+                setattr(self, name, type(current)(state[name]))
             else:
                 current.load_state_dict(state[name])
 
 
 def _state_of(value: Any) -> Any:
-    return value if isinstance(value, int) else value.state_dict()
+    return value if isinstance(value, int | float) else value.state_dict()
 
 
 # --- update helpers ------------------------------------------------------------------------------

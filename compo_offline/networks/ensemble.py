@@ -55,6 +55,17 @@ class EnsembleMLP(nn.Module):
                 x = self.act(x)
         return x
 
+    def member(
+        self, index: int, obs: torch.Tensor, action: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """Critic `index` alone: (B, obs_dim) [and (B, action_dim)] → (B, out_dim)."""
+        x = obs if action is None else torch.cat([obs, action], dim=-1)
+        for i, layer in enumerate(self.layers):
+            x = torch.addmm(layer.bias[index], x, layer.weight[index])
+            if i < len(self.layers) - 1:
+                x = self.act(x)
+        return x
+
 
 class CriticList(nn.Module):
     """`n` separate networks whose outputs are stacked: (n, B, out_dim)."""
@@ -67,8 +78,17 @@ class CriticList(nn.Module):
         """(B, obs_dim) [and (B, action_dim)] → (n, B, out_dim)."""
         return torch.stack([member(obs, action) for member in self.members])
 
+    def member(
+        self, index: int, obs: torch.Tensor, action: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """Critic `index` alone: (B, obs_dim) [and (B, action_dim)] → (B, out_dim)."""
+        return self.members[index](obs, action)
 
-def build_critics(cfg: Any, n: int, *, obs_dim: int, action_dim: int = 0) -> nn.Module:
+
+Critics = EnsembleMLP | CriticList
+
+
+def build_critics(cfg: Any, n: int, *, obs_dim: int, action_dim: int = 0) -> Critics:
     """`n` critics Q(s, a) (or values V(s) when `action_dim` is 0) of the `network` config.
 
     Members are built one after another, so the initial weights are those of `n` separate

@@ -51,8 +51,10 @@ class StateIndependentGaussian(nn.Module):
         return torch.tanh(self.mean(observations))
 
     def distribution(self, observations: torch.Tensor) -> torch.distributions.Normal:
-        """N(tanh(μ(s)), σ²) per action dim."""
-        return torch.distributions.Normal(self(observations), self.log_std().exp())
+        """N(tanh(μ(s)), σ²) per action dim (unvalidated: a diverged run reports a NaN loss)."""
+        return torch.distributions.Normal(
+            self(observations), self.log_std().exp(), validate_args=False
+        )
 
     def log_prob(self, observations: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """log N(a; tanh(μ(s)), σ²), summed over action dims: (B, 1)."""

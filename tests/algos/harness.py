@@ -1,15 +1,29 @@
-"""One harness for every algorithm (STYLE.md): finite losses, moving parameters, exact reloads."""
+"""One harness for every registered algorithm (STYLE.md), its compositional version included.
+
+`check_algorithm(name)`: finite losses with the same keys every update, moving parameters,
+actions in [-1, 1], same seed → same losses, save → load reproduces actions, a resume from a
+checkpoint (through torch.save with weights_only, as `compo train`'s) continues bit for bit,
+and a diverging update reports a non-finite loss, which is what stops `compo train`.
+`check_learns(name)`: the deterministic action moves toward the best action of a tiny task.
+"""
 
 from __future__ import annotations
 
 import copy
+import io
+import math
 from typing import Any
 
 import torch
 
-from compo_offline.algos import TensorBatch, build_algorithm
+from compo_offline.algos import TensorBatch, algorithms, build_algorithm
 from compo_offline.config import compose
 from compo_offline.tasks import ACTION_DIM, OBS_DIM, all_tasks, observation_layout
+
+
+def registered_names() -> list[str]:
+    """Every algorithm and its compositional version: bc, cp_bc, iql, cp_iql, ..."""
+    return [label for name in algorithms() for label in (name, f"cp_{name}")]
 
 
 def synthetic_batch(n: int, seed: int) -> TensorBatch:
@@ -38,10 +52,16 @@ def synthetic_batch(n: int, seed: int) -> TensorBatch:
     )
 
 
-def make_algorithm(algo: str, seed: int = 0) -> Any:
-    cfg = compose("train", [f"algo={algo}"])
+def make_algorithm(algo: str, seed: int = 0, overrides: tuple[str, ...] = ()) -> Any:
+    cfg = compose("train", [f"algo={algo}", *overrides])
     torch.manual_seed(seed)
     return build_algorithm(cfg, OBS_DIM, ACTION_DIM, torch.device("cpu"))
+
+
+def seeded_updates(agent: Any, batch: TensorBatch, count: int, seed: int) -> list[dict]:
+    """`count` updates from torch's RNG at `seed` (algorithms draw their noise from it)."""
+    torch.manual_seed(seed)
+    return [agent.update(batch) for _ in range(count)]
 
 
 def check_algorithm(algo: str) -> None:
@@ -49,27 +69,72 @@ def check_algorithm(algo: str) -> None:
     batch = synthetic_batch(64, seed=1)
     agent = make_algorithm(algo)
     before = [p.detach().clone() for p in _parameters(agent)]
-    losses = [agent.update(batch) for _ in range(3)]
-    assert all(torch.isfinite(torch.tensor(list(step.values()))).all() for step in losses)
+    losses = seeded_updates(agent, batch, 3, seed=0)
+    assert all(step.keys() == losses[0].keys() for step in losses), "the same keys every update"
+    assert all(math.isfinite(v) for step in losses for v in step.values()), losses
     moved = [
         not torch.equal(a, b.detach()) for a, b in zip(before, _parameters(agent), strict=True)
     ]
     assert sum(moved) >= len(moved) * 0.9, "most parameters should move"
+    actions = agent.act(batch.observations)
+    assert actions.shape == (64, ACTION_DIM) and actions.abs().max() <= 1
 
-    # save -> load into a fresh agent gives identical actions and identical next updates
+    # a checkpoint (as compo train writes it) into a fresh agent: same actions, same updates
+    state = _round_trip({"agent": agent.state_dict(), "rng": torch.get_rng_state()})
     clone = make_algorithm(algo, seed=123)
-    clone.load_state_dict(copy.deepcopy(agent.state_dict()))
+    clone.load_state_dict(state["agent"])
     torch.testing.assert_close(
         clone.act(batch.observations), agent.act(batch.observations), rtol=0, atol=0
     )
-    assert clone.update(batch) == agent.update(batch)
+    torch.set_rng_state(state["rng"])
+    resumed = [clone.update(batch) for _ in range(3)]
+    torch.set_rng_state(state["rng"])
+    assert resumed == [agent.update(batch) for _ in range(3)]
+    for a, b in zip(_parameters(agent), _parameters(clone), strict=True):
+        assert torch.equal(a, b)
 
     # same seed -> same losses
-    first = make_algorithm(algo, seed=7)
-    second = make_algorithm(algo, seed=7)
-    assert [first.update(batch) for _ in range(2)] == [second.update(batch) for _ in range(2)]
-    actions = agent.act(batch.observations)
-    assert actions.shape == (64, ACTION_DIM) and actions.abs().max() <= 1
+    first, second = make_algorithm(algo, seed=7), make_algorithm(algo, seed=7)
+    assert seeded_updates(first, batch, 2, 5) == seeded_updates(second, batch, 2, 5)
+
+    # divergence shows in the losses `compo train` checks
+    poisoned = copy.copy(batch)
+    poisoned.observations = torch.full_like(batch.observations, math.nan)
+    assert not all(math.isfinite(v) for v in agent.update(poisoned).values())
+
+
+def bandit_batch(n: int, seed: int) -> tuple[TensorBatch, torch.Tensor]:
+    """A one-step task: reward 1 − mean((a − a*(s))²), data actions a* + noise; also a*(s)."""
+    batch = synthetic_batch(n, seed)
+    weights = torch.randn(OBS_DIM, ACTION_DIM, generator=torch.Generator().manual_seed(0)) * 0.1
+    best = torch.tanh(batch.observations @ weights)
+    noise = torch.randn(n, ACTION_DIM, generator=torch.Generator().manual_seed(seed + 1))
+    batch.actions = (best + 0.2 * noise).clamp(-1, 1)
+    batch.rewards = 1 - ((batch.actions - best) ** 2).mean(dim=1, keepdim=True)
+    batch.terminals = torch.ones(n, 1)
+    return batch, best
+
+
+def check_learns(algo: str, steps: int, overrides: tuple[str, ...] = ()) -> tuple[float, float]:
+    """Distance of the deterministic action to a*(s) on held-out states, before and after."""
+    agent = make_algorithm(algo, overrides=overrides)
+    held_out, best = bandit_batch(256, seed=50)
+
+    def distance() -> float:
+        return float(((agent.act(held_out.observations) - best) ** 2).mean())
+
+    start = distance()
+    torch.manual_seed(0)
+    for step in range(steps):
+        agent.update(bandit_batch(256, seed=step % 8)[0])
+    return start, distance()
+
+
+def _round_trip(state: dict[str, Any]) -> dict[str, Any]:
+    buffer = io.BytesIO()
+    torch.save(state, buffer)
+    buffer.seek(0)
+    return torch.load(buffer, weights_only=True)
 
 
 def _parameters(agent: Any) -> list[torch.Tensor]:
