@@ -124,9 +124,10 @@ def check_learns(algo: str, steps: int, overrides: tuple[str, ...] = ()) -> tupl
         return float(((agent.act(held_out.observations) - best) ** 2).mean())
 
     start = distance()
+    batches = [bandit_batch(256, seed)[0] for seed in range(8)]
     torch.manual_seed(0)
     for step in range(steps):
-        agent.update(bandit_batch(256, seed=step % 8)[0])
+        agent.update(batches[step % 8])
     return start, distance()
 
 
