@@ -47,7 +47,23 @@ ElementOpt = Annotated[
     str | None, typer.Option("--element", help="Same as element=...", show_default=False)
 ]
 SeedOpt = Annotated[int | None, typer.Option("--seed", help="Same as seed=...", show_default=False)]
-AlgoOpt = Annotated[str | None, typer.Option("--algo", help="Same as algo=...", show_default=False)]
+
+
+def _algo_options() -> str:
+    """The `algo=` choices: conf/algo's options, one per registered algorithm and its cp_ version.
+
+    Read from the config group, not the registry, so that `compo --help` imports no torch;
+    tests/algos checks that the two agree.
+    """
+    from compo_offline.resources import conf_dir
+
+    return ", ".join(sorted(path.stem for path in (conf_dir() / "algo").glob("*.yaml")))
+
+
+AlgoOpt = Annotated[
+    str | None,
+    typer.Option("--algo", help=f"Same as algo=...: {_algo_options()}.", show_default=False),
+]
 
 F = TypeVar("F", bound=Callable[..., Any])
 

@@ -32,7 +32,14 @@ from compo_offline.tasks import ELEMENTS, Task
 
 METRICS = ("train_return", "test_return", "train_success", "test_success")
 HEADERS = ("Train Return", "Test Return", "Train Success", "Test Success")
-ALGO_NAMES = {"bc": "BC", "iql": "IQL", "cp_bc": "CP-BC", "cp_iql": "CP-IQL"}
+# Run-directory label -> report name, in row order. The registry's labels
+# (compo_offline.algos.display_names, which tests/algos checks this against) import torch,
+# which `compo report` never does.
+ALGO_NAMES = {
+    "bc": "BC", "iql": "IQL", "td3bc": "TD3+BC", "cql": "CQL", "awac": "AWAC",
+    "cp_bc": "CP-BC", "cp_iql": "CP-IQL", "cp_td3bc": "CP-TD3+BC", "cp_cql": "CP-CQL",
+    "cp_awac": "CP-AWAC",
+}  # fmt: skip
 DATASET_ORDER = ("expert", "medium", "medium-replay", "warmstart", "random")
 SAMPLING_ORDER = ("uniform", "compositional", "restricted", "smallscale", "custom")
 EPISODES = Path("eval") / "episodes.csv"
@@ -60,7 +67,7 @@ class ReportRow:
 
     @property
     def name(self) -> str:
-        """The paper's name of the algorithm (BC, IQL, CP-BC, CP-IQL), else its label."""
+        """The algorithm's report name (BC, CP-IQL, TD3+BC, ...), else its run-directory label."""
         return ALGO_NAMES.get(self.algo, self.algo)
 
 

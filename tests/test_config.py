@@ -125,7 +125,7 @@ def test_datasets_map_to_store_folders() -> None:
 @pytest.mark.parametrize(
     ("overrides", "message"),
     [
-        (["algo=sac"], "unknown algo 'sac'; valid: bc, cp_bc, cp_iql, iql"),
+        (["algo=sac"], "unknown algo 'sac'; valid: awac, bc, cp_awac, cp_bc, cp_cql, cp_iql, cp_td3bc, cql, iql, td3bc"),
         (["dataset=replay"], "unknown dataset 'replay'; valid: expert, medium, medium-replay, random, scripted, warmstart"),
         (["seeed=1"], "unknown config key 'seeed'; valid: "),
         (["+seeed=1"], "unknown config key 'seeed'; valid: "),
@@ -138,7 +138,7 @@ def test_datasets_map_to_store_folders() -> None:
         (["element=IIWA"], "element=IIWA applies only to sampling=restricted or smallscale, not uniform"),
         (["sampling=smallscale", "element=Pnada"], "unknown element 'Pnada'"),
         (["device=gpu"], "device='gpu'; valid: auto, cpu, cuda"),
-        (["algo.kind=cql"], "algo.kind='cql' is not known; valid: bc, iql"),
+        (["algo.kind=sac"], "algo.kind='sac' is not known; valid: awac, bc, cql, iql, td3bc"),
         (["network=compositional", "+network.modules.gripper={hidden: [1]}"], "network.modules must be exactly"),
     ],
 )  # fmt: skip

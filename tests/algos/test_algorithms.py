@@ -16,6 +16,7 @@ from compo_offline.algos.cql import conservative_loss, sac_actor_loss, temperatu
 from compo_offline.algos.iql import advantage_weights, expectile_loss
 from compo_offline.algos.td3bc import smoothed_target_action, td3bc_actor_loss
 from compo_offline.networks.heads import squashed_log_prob
+from compo_offline.report import ALGO_NAMES
 from tests.algos.harness import (
     check_algorithm,
     check_learns,
@@ -34,6 +35,7 @@ def test_the_registry_holds_every_algorithm_with_a_yaml_and_a_label() -> None:
     assert list(algorithms()) == ["awac", "bc", "cql", "iql", "td3bc"]
     assert {p.stem for p in (conf_dir() / "algo").glob("*.yaml")} == set(registered_names())
     names = display_names()
+    assert names == ALGO_NAMES  # the report's table, which must not import torch
     assert [names[k] for k in ("bc", "cp_iql", "td3bc", "cp_cql", "awac")] == [
         "BC", "CP-IQL", "TD3+BC", "CP-CQL", "AWAC"
     ]  # fmt: skip
