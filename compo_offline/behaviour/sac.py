@@ -9,7 +9,6 @@ is the behaviour agent of the "warmstart" data: every transition it sees is the 
 from __future__ import annotations
 
 import copy
-import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -17,48 +16,22 @@ from typing import Any
 import gymnasium
 import numpy as np
 import torch
-import torch.nn.functional as F
 from torch import nn
 from tqdm import tqdm
 
-from compo_offline.algos.base import TensorBatch
+from compo_offline.algos.base import (
+    TensorBatch,
+    frozen,
+    gradient_step,
+    polyak_update,
+    twin_critic_loss,
+)
+from compo_offline.networks.heads import TanhGaussian
 from compo_offline.networks.mlp import MLP
 
-LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0
 GAMMA = 0.99  # SACConfig has no discount: Spinning Up's default
 
 Transition = Callable[[np.ndarray, np.ndarray, float, bool, bool, np.ndarray, dict[str, Any]], None]
-
-
-class SquashedGaussianActor(nn.Module):
-    """π(·|s) = tanh(N(μ(s), σ(s))) with one MLP giving μ and log σ ∈ [-20, 2]."""
-
-    def __init__(self, obs_dim: int, action_dim: int, hidden_sizes: list[int]) -> None:
-        super().__init__()
-        self.net = MLP(obs_dim, 2 * action_dim, hidden_sizes)
-        self.action_dim = action_dim
-
-    def forward(
-        self, obs: torch.Tensor, noise: torch.Tensor | None
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Action tanh(μ + σ·noise) (tanh(μ) when noise is None) and its log-prob, (B, 1)."""
-        mu, log_std = self.net(obs).split(self.action_dim, dim=-1)
-        log_std = log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
-        u = mu if noise is None else mu + log_std.exp() * noise
-        return torch.tanh(u), squashed_log_prob(u, mu, log_std)
-
-
-def squashed_log_prob(u: torch.Tensor, mu: torch.Tensor, log_std: torch.Tensor) -> torch.Tensor:
-    """log N(u; μ, σ) − Σ log(1 − tanh(u)²); the latter as 2(log 2 − u − softplus(−2u)), stable."""
-    z = (u - mu) / log_std.exp()
-    gaussian = -0.5 * z**2 - log_std - 0.5 * math.log(2 * math.pi)
-    correction = 2 * (math.log(2) - u - F.softplus(-2 * u))
-    return (gaussian - correction).sum(dim=-1, keepdim=True)
-
-
-def critic_loss(q_values: list[torch.Tensor], target: torch.Tensor) -> torch.Tensor:
-    """Σ_i mean((Q_i − y)²)."""
-    return sum(((q - target) ** 2).mean() for q in q_values)  # type: ignore[return-value]
 
 
 def actor_loss(log_prob: torch.Tensor, q_min: torch.Tensor, alpha: float) -> torch.Tensor:
@@ -76,7 +49,8 @@ class SAC:
         self.device = torch.device(device)
         torch.manual_seed(seed)  # the networks' initial weights
         hidden = list(cfg.hidden_sizes)
-        self.actor = SquashedGaussianActor(obs_dim, action_dim, hidden).to(self.device)
+        # π(·|s) = tanh(N(μ(s), σ(s))), μ and log σ ∈ [-20, 2] from one MLP
+        self.actor = TanhGaussian(MLP(obs_dim, 2 * action_dim, hidden), action_dim).to(self.device)
         self.critics = nn.ModuleList(
             MLP(obs_dim, 1, hidden, action_dim=action_dim) for _ in range(2)
         ).to(self.device)
@@ -89,7 +63,7 @@ class SAC:
     def _sample(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         shape = (obs.shape[0], self.actor.action_dim)
         noise = torch.randn(shape, generator=self.generator, device=self.device)
-        return self.actor(obs, noise)
+        return self.actor.rsample(obs, noise)
 
     def update(self, batch: TensorBatch) -> dict[str, float]:
         """Critic step, actor step against the updated critics, then the Polyak update."""
@@ -104,26 +78,19 @@ class SAC:
             y = batch.rewards + GAMMA * (1.0 - batch.terminals) * (
                 next_q - cfg.alpha * next_log_prob
             )
-        q_loss = critic_loss([q(batch.observations, batch.actions) for q in self.critics], y)
-        self.critic_optimizer.zero_grad(set_to_none=True)
-        q_loss.backward()
-        self.critic_optimizer.step()
+        q = torch.stack([q(batch.observations, batch.actions) for q in self.critics])
+        q_loss = twin_critic_loss(q, y)
+        gradient_step(self.critic_optimizer, q_loss)
 
         # Critics frozen so the actor's loss does not leave gradients on them.
-        self.critics.requires_grad_(False)
-        action, log_prob = self._sample(batch.observations)
-        q_min = torch.stack([q(batch.observations, action) for q in self.critics]).min(dim=0).values
-        pi_loss = actor_loss(log_prob, q_min, cfg.alpha)
-        self.actor_optimizer.zero_grad(set_to_none=True)
-        pi_loss.backward()
-        self.actor_optimizer.step()
-        self.critics.requires_grad_(True)
-
-        with torch.no_grad():
-            for target, online in zip(
-                self.target_critics.parameters(), self.critics.parameters(), strict=True
-            ):
-                target.lerp_(online, 1.0 - cfg.polyak)
+        with frozen(self.critics):
+            action, log_prob = self._sample(batch.observations)
+            q_min = (
+                torch.stack([q(batch.observations, action) for q in self.critics]).min(dim=0).values
+            )
+            pi_loss = actor_loss(log_prob, q_min, cfg.alpha)
+            gradient_step(self.actor_optimizer, pi_loss)
+        polyak_update(self.target_critics, self.critics, 1.0 - cfg.polyak)
         return {
             "critic_loss": q_loss.item(),
             "actor_loss": pi_loss.item(),
@@ -136,7 +103,7 @@ class SAC:
         x = torch.as_tensor(np.asarray(obs, dtype=np.float32), device=self.device)
         single = x.ndim == 1
         x = x.unsqueeze(0) if single else x
-        action = self.actor(x, None)[0] if deterministic else self._sample(x)[0]
+        action = self.actor(x) if deterministic else self._sample(x)[0]
         out = action.cpu().numpy()
         return out[0] if single else out
 
