@@ -13,8 +13,8 @@ import torch
 
 from compo_offline.algos.base import TensorBatch
 from compo_offline.behaviour.sac import SAC, train_sac
-from compo_offline.networks.heads import squashed_log_prob
 from compo_offline.config import SACConfig, compose
+from compo_offline.networks.heads import squashed_log_prob
 
 OBS_DIM, ACTION_DIM = 6, 3
 
