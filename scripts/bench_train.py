@@ -46,6 +46,7 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
+import math
 import os
 import platform
 import statistics
@@ -63,14 +64,18 @@ import numpy as np
 import torch
 from torch import nn
 
-ALGOS = ("bc", "iql", "cp_bc", "cp_iql")
+ALGOS = (
+    "bc", "iql", "td3bc", "cql", "awac", "cp_bc", "cp_iql", "cp_td3bc", "cp_cql", "cp_awac"
+)  # fmt: skip
+FLOOR_ALGOS = ("bc", "iql", "cp_bc", "cp_iql")  # the matmul floor is modelled for these
 BATCHES = (1024, 8192, 57344)
 DEFAULT_D3RLPY = "/tmp/d3venv/bin/python"
 OBS_DIM, ACTION_DIM, ID_DIM, HORIZON = 93, 8, 16, 500
 RESULT_MARK = "BENCH_TRAIN_RESULT "
 # Quoted anchors (steps/s on this machine class, not measured here) and the issue's targets.
 PAPER_CP = {"cp_bc": {1024: 40.5, 8192: 7.5}, "cp_iql": {1024: 6.1, 8192: 1.4}}
-TARGET_VS_D3RLPY = {"bc": 2.0, "iql": 1.5}  # × d3rlpy 2.8.1 at batch >= 8192
+TARGET_VS_D3RLPY = {"bc": 2.0, "iql": 1.5, "td3bc": 1.5, "cql": 1.5, "awac": 1.5}  # × d3rlpy
+# 2.8.1 at batch >= 8192
 TARGET_CP = {"cp_bc": 15.0, "cp_iql": 2.8}  # steps/s at batch 8192
 
 
@@ -200,6 +205,21 @@ def d3rlpy_child(spec: dict[str, Any]) -> None:
                 learning_rate=1e-3,
                 policy_type="deterministic",
                 encoder_factory=mlp,
+            )
+        if algo == "td3bc":  # d3rlpy's defaults: alpha 2.5, noise 0.2 / 0.5, delay 2
+            return d3rlpy.algos.TD3PlusBCConfig(
+                batch_size=batch, actor_encoder_factory=mlp, critic_encoder_factory=mlp
+            )
+        if algo == "cql":  # the Lagrangian alpha off, as ours by default
+            return d3rlpy.algos.CQLConfig(
+                batch_size=batch,
+                actor_encoder_factory=mlp,
+                critic_encoder_factory=mlp,
+                alpha_learning_rate=0.0,
+            )
+        if algo == "awac":
+            return d3rlpy.algos.AWACConfig(
+                batch_size=batch, actor_encoder_factory=mlp, critic_encoder_factory=mlp
             )
         return d3rlpy.algos.IQLConfig(
             batch_size=batch,
@@ -410,9 +430,11 @@ def masked_reference() -> Iterator[None]:
     The agents' own constructors run unchanged (optimisers, target copies); only the network
     factory they call is wrapped, so each reference starts from the fast network's weights.
     """
+    import importlib
+    from contextlib import ExitStack
     from unittest.mock import patch
 
-    from compo_offline.algos import bc, iql
+    from compo_offline.algos import algorithms
     from compo_offline.networks import build_network
     from compo_offline.networks.compositional import CompositionalNetwork
 
@@ -420,7 +442,13 @@ def masked_reference() -> Iterator[None]:
         net = build_network(*args, **kwargs)
         return MaskedLoopNetwork(net) if isinstance(net, CompositionalNetwork) else net
 
-    with patch.object(bc, "build_network", build), patch.object(iql, "build_network", build):
+    users = [spec.agent.__module__ for spec in algorithms().values()]
+    users += ["compo_offline.networks.ensemble", "compo_offline.networks.heads"]
+    with ExitStack() as stack:
+        for name in users:
+            module = importlib.import_module(name)
+            if hasattr(module, "build_network"):
+                stack.enter_context(patch.object(module, "build_network", build))
         yield
 
 
@@ -473,12 +501,20 @@ def backward_mms(layers: list[Layer]) -> list[tuple[int, int, int]]:
 
 def update_mms(agent: Any, counts: dict[str, list[int]], batch: int) -> list[tuple[int, int, int]]:
     """The matmuls of one `update`, in the order the algorithm runs its passes."""
-    from compo_offline.algos import IQL
+    from compo_offline.algos.iql import IQL
+    from compo_offline.networks.ensemble import EnsembleMLP
 
     if not isinstance(agent, IQL):
         policy = network_layers(agent.policy, counts, batch)
         return forward_mms(policy) + backward_mms(policy)
-    critics = [network_layers(c, counts, batch) for c in agent.critics]
+    if isinstance(agent.critics, EnsembleMLP):  # the batched twin critics: per member
+        per_member = [
+            Layer((batch,), layer.weight.shape[1], layer.weight.shape[2], i > 0)
+            for i, layer in enumerate(agent.critics.layers)
+        ]
+        critics = [per_member] * agent.critics.layers[0].n
+    else:
+        critics = [network_layers(c, counts, batch) for c in agent.critics.members]
     value = network_layers(agent.value, counts, batch)
     policy = network_layers(agent.policy.mean, counts, batch)
     mms = [mm for c in critics for mm in forward_mms(c)]  # target critics (same shapes)
@@ -578,10 +614,12 @@ def measure_ours(
         out[case] = measure(step, timing)
         rate = out[case]["steps_per_s"]  # type: ignore[index]
         print(f"# ours {algo} {batch} {case}: {rate:.3g} steps/s", file=sys.stderr, flush=True)
-        if case == "fp32":
+        if case == "fp32" and algo in FLOOR_ALGOS:
             counts = module_counts(sampler.sample())
             mms = update_mms(agent, counts, batch)
         del agent, sampler
+    if algo not in FLOOR_ALGOS:
+        return out
     repeats = 1 if args.quick else (5 if batch <= 8192 else 2)
     out["floor"] = {
         "gflop": sum(2 * m * k * n for m, k, n in mms) / 1e9,
@@ -684,7 +722,7 @@ def report(
         anchor_result = (d3 or {}).get("results", {}).get(f"{base}/{batch}")
         anchor = anchor_result["steps_per_s"] if anchor_result and base == algo else None
         if base != algo:
-            paper = PAPER_CP[algo].get(batch)
+            paper = PAPER_CP.get(algo, {}).get(batch)
             d3_cell = "n/a (MLP only)"
             ratio_cell = f"{fp32 / paper:.2f}× paper code*" if paper else "—"
         elif d3 is None:
@@ -697,7 +735,7 @@ def report(
             if masked
             else ("—", "—")
         )
-        fraction = r["floor"]["fp32_s"] * fp32
+        fraction = r["floor"]["fp32_s"] * fp32 if r.get("floor") else math.nan
         print(
             f"| {algo} | {batch:,} | {rate(fp32)} | {rate(r['bf16']['steps_per_s'])} | "
             f"{d3_cell} | {ratio_cell} | {masked_cells[0]} | {masked_cells[1]} | "
@@ -711,6 +749,8 @@ def report(
     print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for key, r in ours.items():
         algo, batch_text = key.split("/")
+        if not r.get("floor"):
+            continue
         floor, fp32, bf16 = r["floor"], r["fp32"], r["bf16"]
         steps = "/".join(str(r[c]["steps"]) for c in ("fp32", "bf16", "masked") if r.get(c))
         print(
