@@ -404,7 +404,9 @@ def _one_line(message: str) -> str:
 def _typed(command: str, raw: DictConfig) -> DictConfig:
     schema = OmegaConf.structured(SCHEMAS[command])
     # As plain data: a `+algo.<typo>=` that Hydra forced into a schema node must fail the merge.
-    raw = OmegaConf.create(OmegaConf.to_container(raw, resolve=False))
+    plain = OmegaConf.create(OmegaConf.to_container(raw, resolve=False))
+    assert isinstance(plain, DictConfig)
+    raw = plain
     option_schemas = dict(OPTION_SCHEMAS)
     if command in ALGO_COMMANDS:
         option_schemas["algo"] = ("kind", algo_schemas())

@@ -59,6 +59,7 @@ def awac_weights(advantage: torch.Tensor, lam: float) -> torch.Tensor:
 class AWAC(AgentBase):
     """AWAC over any network (`network=compositional` gives CP-AWAC)."""
 
+    policy: StateIndependentGaussian
     checkpointed = (
         "policy",
         "critics",

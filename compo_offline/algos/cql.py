@@ -93,6 +93,7 @@ def temperature_loss(
 class CQL(AgentBase):
     """CQL over any network (`network=compositional` gives CP-CQL)."""
 
+    policy: TanhGaussian
     checkpointed = (
         "policy",
         "critics",

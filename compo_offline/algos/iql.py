@@ -65,6 +65,7 @@ def advantage_weights(
 class IQL(AgentBase):
     """IQL over any network (`network=compositional` gives CP-IQL)."""
 
+    policy: StateIndependentGaussian
     checkpointed = (
         "policy",
         "critics",

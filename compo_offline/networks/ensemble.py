@@ -8,7 +8,7 @@ of two. Other networks (the compositional one) keep one module per critic and st
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, cast
 
 import torch
 from torch import nn
@@ -61,7 +61,8 @@ class EnsembleMLP(nn.Module):
         """Critic `index` alone: (B, obs_dim) [and (B, action_dim)] → (B, out_dim)."""
         x = obs if action is None else torch.cat([obs, action], dim=-1)
         for i, layer in enumerate(self.layers):
-            x = torch.addmm(layer.bias[index], x, layer.weight[index])
+            linear = cast(EnsembleLinear, layer)
+            x = torch.addmm(linear.bias[index], x, linear.weight[index])
             if i < len(self.layers) - 1:
                 x = self.act(x)
         return x
