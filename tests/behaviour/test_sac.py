@@ -102,7 +102,7 @@ def test_log_prob_matches_the_written_out_formula() -> None:
     # The actor's sampled action and log-prob agree with the same formula on its own μ, log σ.
     agent = SAC(tiny_cfg(), 2, 2, "cpu", seed=0)
     obs, noise = torch.randn(4, 2), torch.randn(4, 2)
-    action, log_prob = agent.actor(obs, noise)
+    action, log_prob = agent.actor.rsample(obs, noise)
     mu, log_std = agent.actor.net(obs).split(2, dim=-1)
     log_std = log_std.clamp(-20, 2)
     u = mu + log_std.exp() * noise
@@ -116,7 +116,7 @@ def test_log_std_is_clipped() -> None:
         agent.actor.net.net[-2].bias.copy_(torch.tensor([0.0, 0.0, 50.0, -50.0]))
         agent.actor.net.net[-2].weight.zero_()
     u = torch.tensor([[1.0, 1.0]])
-    _, log_prob = agent.actor(torch.zeros(1, 2), u)
+    _, log_prob = agent.actor.rsample(torch.zeros(1, 2), u)
     expected = squashed_log_prob(
         torch.tensor([[math.exp(2.0), math.exp(-20.0)]]),
         torch.zeros(1, 2),
