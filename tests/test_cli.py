@@ -86,7 +86,7 @@ def test_split_layout_published_writes_the_papers_folder_names(
         (["split", "sampling=random"], "unknown sampling 'random'; valid: compositional, default"),
         (["split", "--seed", "1", "seed=2"], "--seed 1 conflicts with the override seed=2"),
         (["split", "--check"], "--check needs one or more split files"),
-        (["train", "algo=foo"], "unknown algo 'foo'; valid: bc, cp_bc, cp_iql, iql"),
+        (["train", "algo=foo"], "unknown algo 'foo'; valid: awac, bc, cp_awac, cp_bc, cp_cql, cp_iql, cp_td3bc, cql, iql, td3bc"),
         (["train", "--dataset", "medium", "dataset=expert"], "--dataset medium conflicts with the override dataset=expert"),
         (["train", "-m", "--seed", "1", "seed=0,1"], "--seed 1 conflicts with the override seed=0,1"),
         (["train", "-m", "algo=bc,foo"], "bad sweep: In 'shared': Could not find 'algo/foo'"),

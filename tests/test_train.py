@@ -180,7 +180,7 @@ def test_eval_every_logs_online_return_and_success(
 # Trains in a child process; the 8th update sends the process a signal after its batch is drawn.
 _SIGNAL_CHILD = """
 import os, signal, sys
-from compo_offline.algos import IQL
+from compo_offline.algos.iql import IQL
 from compo_offline.config import compose
 from compo_offline.train import run_train
 
@@ -268,7 +268,7 @@ def test_a_second_process_on_a_run_directory_is_refused(
 ) -> None:
     import os
 
-    from compo_offline.algos import BC
+    from compo_offline.algos.bc import BC
     from compo_offline.errors import UserError
 
     cfg = config(data_root, tmp_path, split_file, "train.steps=4", "train.checkpoint_every=1")
@@ -291,7 +291,7 @@ def test_a_second_process_on_a_run_directory_is_refused(
 def test_a_run_killed_before_its_first_checkpoint_starts_over(
     data_root: Path, split_file: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, resume: bool
 ) -> None:
-    from compo_offline.algos import BC
+    from compo_offline.algos.bc import BC
 
     update, calls = BC.update, [0]
 
