@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import typer.completion
 from typer.testing import CliRunner
 
 from compo_offline.cli import app
@@ -26,8 +27,10 @@ def test_help_lists_every_command(runner: CliRunner) -> None:
         assert command in result.output
 
 
-def test_shell_completion(runner: CliRunner) -> None:
-    shown = runner.invoke(app, ["--show-completion", "bash"], prog_name="compo")
+def test_shell_completion(runner: CliRunner, monkeypatch: pytest.MonkeyPatch) -> None:
+    # The shell is detected from the process tree, which a background or CI job may not show.
+    monkeypatch.setattr(typer.completion, "_get_shell_name", lambda: "bash")
+    shown = runner.invoke(app, ["--show-completion"], prog_name="compo")
     assert shown.exit_code == 0, shown.output
     assert "complete -o default -F _compo_completion compo" in shown.output
     env = {"_COMPO_COMPLETE": "complete_bash", "COMP_WORDS": "compo tr", "COMP_CWORD": "1"}
