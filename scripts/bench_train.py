@@ -502,19 +502,11 @@ def backward_mms(layers: list[Layer]) -> list[tuple[int, int, int]]:
 def update_mms(agent: Any, counts: dict[str, list[int]], batch: int) -> list[tuple[int, int, int]]:
     """The matmuls of one `update`, in the order the algorithm runs its passes."""
     from compo_offline.algos.iql import IQL
-    from compo_offline.networks.ensemble import EnsembleMLP
 
     if not isinstance(agent, IQL):
         policy = network_layers(agent.policy, counts, batch)
         return forward_mms(policy) + backward_mms(policy)
-    if isinstance(agent.critics, EnsembleMLP):  # the batched twin critics: per member
-        per_member = [
-            Layer((batch,), layer.weight.shape[1], layer.weight.shape[2], i > 0)
-            for i, layer in enumerate(agent.critics.layers)
-        ]
-        critics = [per_member] * agent.critics.layers[0].n
-    else:
-        critics = [network_layers(c, counts, batch) for c in agent.critics.members]
+    critics = [network_layers(c, counts, batch) for c in agent.critics]
     value = network_layers(agent.value, counts, batch)
     policy = network_layers(agent.policy.mean, counts, batch)
     mms = [mm for c in critics for mm in forward_mms(c)]  # target critics (same shapes)

@@ -7,7 +7,7 @@ import math
 import torch
 from omegaconf import OmegaConf
 
-from compo_offline.networks.ensemble import EnsembleMLP, build_critics
+from compo_offline.networks.ensemble import build_critics
 from compo_offline.networks.heads import (
     FixedStdGaussian,
     StateIndependentGaussian,
@@ -66,17 +66,15 @@ def test_deterministic_tanh_keeps_the_body_s_parameter_names() -> None:
     assert head(torch.randn(4, 3)).abs().max() <= 1
 
 
-def test_batched_critics_equal_the_mlps_they_start_from() -> None:
+def test_critics_are_the_networks_separate_builds_give() -> None:
     torch.manual_seed(3)
     critics = build_critics(MLP_CFG, 2, obs_dim=5, action_dim=2)
     torch.manual_seed(3)
-    separate = [MLP(5, 1, [16, 16], action_dim=2) for _ in range(2)]
-    assert isinstance(critics, EnsembleMLP)
-    obs, act = torch.randn(6, 5, requires_grad=True), torch.randn(6, 2)
-    out = critics(obs, act)
+    separate = torch.nn.ModuleList(MLP(5, 1, [16, 16], action_dim=2) for _ in range(2))
+    # the checkpoint layout of a plain module list, as the critics had before the ensemble
+    assert critics.state_dict().keys() == separate.state_dict().keys()
+    obs, act = torch.randn(6, 5), torch.randn(6, 2)
     expected = torch.stack([m(obs, act) for m in separate])
-    torch.testing.assert_close(out, expected)
+    assert torch.equal(critics(obs, act), expected)
     for i in range(2):
-        torch.testing.assert_close(critics.member(i, obs, act), expected[i])
-    grad = torch.autograd.grad(out.sum(), obs)[0]
-    torch.testing.assert_close(grad, torch.autograd.grad(expected.sum(), obs)[0])
+        assert torch.equal(critics.member(i, obs, act), expected[i])
