@@ -7,14 +7,18 @@ before those features (composuite.md §7.1). The robot module ends in the output
 
 Mixed-task batches run without a loop over rows: the four modules of an axis are stacked into
 (4, in, out) weights, rows are gathered into a padded (4, rows, in) tensor grouped by module, and
-each layer is one batched matmul. Routing is computed once per forward from the one-hot ids.
+each layer is one batched matmul. Routing (the grouping) depends only on the one-hot ids: it is
+computed once per forward for all four axes, or once per batch for every network of an update
+inside `shared_routing`.
 """
 
 from __future__ import annotations
 
 import functools
 import math
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from contextlib import contextmanager
+from contextvars import ContextVar
 from dataclasses import dataclass
 from typing import cast
 
@@ -59,23 +63,89 @@ class Routing:
     @staticmethod
     def from_one_hot(one_hot: torch.Tensor) -> Routing:
         """Group the rows of a batch by the argmax of their (B, 4) one-hot block."""
-        module = one_hot.argmax(dim=1)
-        batch = module.shape[0]
-        counts = torch.bincount(module, minlength=one_hot.shape[1])
-        order = torch.argsort(module, stable=True)
-        starts = torch.cumsum(counts, 0) - counts
-        sorted_module = module[order]
-        slot_sorted = torch.arange(batch, device=module.device) - starts[sorted_module]
-        width = int(counts.max()) if batch else 0
-        if torch.is_autocast_enabled("cpu"):
-            width = -(-width // BF16_WIDTH_MULTIPLE) * BF16_WIDTH_MULTIPLE
-        padded = torch.full(
-            (one_hot.shape[1], width), batch, dtype=torch.long, device=module.device
-        )
-        padded[sorted_module, slot_sorted] = order
-        slot = torch.empty_like(module)
-        slot[order] = slot_sorted
-        return Routing(padded, module, slot)
+        return _group_rows(one_hot.argmax(dim=1).unsqueeze(0), one_hot.shape[1])[0]
+
+
+def _group_rows(modules: torch.Tensor, n: int) -> list[Routing]:
+    """The Routing of each row of `modules` ((axes, B) module indices in [0, n)).
+
+    All axes at once, so that sizing the padded groups costs one device-to-host copy per batch.
+    """
+    axes, batch = modules.shape
+    device = modules.device
+    offsets = torch.arange(axes, device=device).unsqueeze(1) * n
+    counts = torch.bincount((modules + offsets).flatten(), minlength=axes * n).view(axes, n)
+    widths = counts.max(dim=1).values.tolist() if batch else [0] * axes  # the one host sync
+    if torch.is_autocast_enabled(device.type):
+        widths = [-(-w // BF16_WIDTH_MULTIPLE) * BF16_WIDTH_MULTIPLE for w in widths]
+    order = torch.argsort(modules, dim=1, stable=True)
+    sorted_module = modules.gather(1, order)
+    starts = torch.cumsum(counts, 1) - counts
+    slot_sorted = torch.arange(batch, device=device) - starts.gather(1, sorted_module)
+    slot = torch.empty_like(modules).scatter_(1, order, slot_sorted)
+    out = []
+    for a, width in enumerate(widths):
+        padded = torch.full((n, width), batch, dtype=torch.long, device=device)
+        padded[sorted_module[a], slot_sorted[a]] = order[a]
+        out.append(Routing(padded, modules[a], slot[a]))
+    return out
+
+
+@dataclass(frozen=True)
+class Routes:
+    """The Routing of every axis for one batch; it depends only on the rows' one-hot task ids."""
+
+    axes: Mapping[str, Routing]
+
+    @staticmethod
+    def of(obs: torch.Tensor, layout: ObservationLayout) -> Routes:
+        """Route the (B, dim) observations `obs` laid out as `layout`."""
+        blocks = [obs[:, layout.one_hot_slice(axis)] for axis in COMPOSITIONAL_CHAIN]
+        modules = torch.stack([block.argmax(dim=1) for block in blocks])
+        routings = _group_rows(modules, blocks[0].shape[1])
+        return Routes(dict(zip(COMPOSITIONAL_CHAIN, routings, strict=True)))
+
+
+class _RouteCache:
+    """The routes computed inside one `shared_routing` block, by observation tensor.
+
+    It holds the tensors, so none is freed and its id reused while the block runs; an entry is
+    used only for the same tensor object, unmodified (`_version`), layout and autocast state.
+    """
+
+    def __init__(self, same_tasks: Sequence[torch.Tensor]) -> None:
+        self.same_tasks = tuple(same_tasks)
+        self._entries: list[tuple[torch.Tensor, int, ObservationLayout, bool, Routes]] = []
+
+    def routes(self, obs: torch.Tensor, layout: ObservationLayout) -> Routes:
+        autocast = torch.is_autocast_enabled(obs.device.type)
+        for tensor, version, known_layout, known_autocast, routes in self._entries:
+            if (tensor is obs and version == obs._version and known_layout == layout
+                    and known_autocast == autocast):  # fmt: skip
+                return routes
+        routes = Routes.of(obs, layout)
+        group = self.same_tasks if any(obs is t for t in self.same_tasks) else (obs,)
+        self._entries += [(t, t._version, layout, autocast, routes) for t in group]
+        return routes
+
+
+_ACTIVE_CACHE: ContextVar[_RouteCache | None] = ContextVar("compositional_routes", default=None)
+
+
+@contextmanager
+def shared_routing(*same_tasks: torch.Tensor) -> Iterator[None]:
+    """Inside, every compositional network routes each observation tensor once, not per call.
+
+    Wrap one update: its actor, critics and value networks then share the routing of the
+    batch's observations. `same_tasks` names tensors whose rows hold the same tasks row by row
+    (a batch's observations and next observations): they share a single routing. Outputs are
+    bit-identical to routing per call.
+    """
+    token = _ACTIVE_CACHE.set(_RouteCache(same_tasks))
+    try:
+        yield
+    finally:
+        _ACTIVE_CACHE.reset(token)
 
 
 class StackedLinear(nn.Module):
@@ -189,15 +259,16 @@ class CompositionalNetwork(nn.Module):
 
     def forward(self, obs: torch.Tensor, action: torch.Tensor | None = None) -> torch.Tensor:
         """(B, 93) observations [and (B, action_dim) actions] → (B, out_dim)."""
+        cache = _ACTIVE_CACHE.get()
+        routes = Routes.of(obs, self.layout) if cache is None else cache.routes(obs, self.layout)
         prev: torch.Tensor | None = None
         for axis in COMPOSITIONAL_CHAIN:
-            routing = Routing.from_one_hot(obs[:, self.layout.one_hot_slice(axis)])
             own = obs[:, self.layout.groups[MODULE_INPUTS[axis]]]
             if axis == "robot" and self.action_dim:
                 assert action is not None, "this network needs an action"
                 own = torch.cat([own, action], dim=-1)
             output_act = self.output_act if axis == "robot" else None
-            prev = self._route(self.stack(axis), routing, own, prev, output_act)
+            prev = self._route(self.stack(axis), routes.axes[axis], own, prev, output_act)
         assert prev is not None
         return prev
 

@@ -2,13 +2,21 @@
 
 from __future__ import annotations
 
+from contextlib import nullcontext
+
 import pytest
 import torch
 from torch import nn
 
 from compo_offline.config import compose
-from compo_offline.networks import build_network
-from compo_offline.networks.compositional import MODULE_INPUTS, CompositionalNetwork, Routing
+from compo_offline.networks import build_network, compositional
+from compo_offline.networks.compositional import (
+    MODULE_INPUTS,
+    CompositionalNetwork,
+    Routes,
+    Routing,
+    shared_routing,
+)
 from compo_offline.tasks import COMPOSITIONAL_CHAIN, all_tasks, observation_layout
 
 LAYOUT = observation_layout(True)
@@ -78,10 +86,11 @@ def network_cfg():
     return compose("train", ["network=compositional"]).network
 
 
+@pytest.mark.parametrize("shared", [False, True])
 @pytest.mark.parametrize("action_dim", [0, 8])
 @pytest.mark.parametrize("n_tasks", [1, 3, 256])
 def test_fast_network_equals_the_masked_reference(
-    network_cfg, action_dim: int, n_tasks: int
+    network_cfg, action_dim: int, n_tasks: int, shared: bool
 ) -> None:
     generator = torch.Generator().manual_seed(n_tasks + action_dim)
     torch.manual_seed(n_tasks)
@@ -100,7 +109,9 @@ def test_fast_network_equals_the_masked_reference(
         if action_dim
         else None
     )
-    out_fast = fast(obs, action)
+    with shared_routing(obs) if shared else nullcontext():
+        fast(obs, action)  # inside the block a second call reuses this call's routing
+        out_fast = fast(obs, action)
     out_ref = reference(obs, action)
     torch.testing.assert_close(out_fast, out_ref, atol=1e-5, rtol=0)
     weights = torch.randn(out_fast.shape, generator=generator, dtype=torch.float64)
@@ -154,3 +165,91 @@ def test_routing_groups_rows_by_module() -> None:
 def test_compositional_needs_task_ids(network_cfg) -> None:
     with pytest.raises(ValueError, match="93-dim observation with task ids; got 77"):
         build_network(network_cfg, 8, obs_dim=77)
+
+
+def test_routes_of_a_batch_route_each_axis_as_its_one_hot_block() -> None:
+    obs = random_batch(61, torch.Generator().manual_seed(3)).float()
+    routes = Routes.of(obs, LAYOUT)
+    for axis in COMPOSITIONAL_CHAIN:
+        alone = Routing.from_one_hot(obs[:, LAYOUT.one_hot_slice(axis)])
+        for field in ("padded", "module", "slot"):
+            assert torch.equal(getattr(routes.axes[axis], field), getattr(alone, field))
+
+
+def update_networks(network_cfg) -> dict[str, CompositionalNetwork]:
+    """The networks of a CP-IQL update: actor, twin critics, value."""
+    torch.manual_seed(0)
+    return {
+        "actor": build_network(network_cfg, 8, obs_dim=93),
+        "q1": build_network(network_cfg, 1, obs_dim=93, action_dim=8),
+        "q2": build_network(network_cfg, 1, obs_dim=93, action_dim=8),
+        "value": build_network(network_cfg, 1, obs_dim=93),
+    }
+
+
+def update_outputs(
+    nets: dict[str, CompositionalNetwork],
+    obs: torch.Tensor,
+    next_obs: torch.Tensor,
+    action: torch.Tensor,
+) -> list[torch.Tensor]:
+    """Every network's output on a batch, as an update calls them, and all the gradients."""
+    outputs = [
+        nets["actor"](obs),
+        nets["q1"](obs, action),
+        nets["q2"](obs, action),
+        nets["value"](obs),
+        nets["value"](next_obs),
+    ]
+    params = [p for net in nets.values() for p in net.parameters()]
+    grads = torch.autograd.grad(sum(o.square().sum() for o in outputs), params)
+    return [*outputs, *grads]
+
+
+@pytest.mark.parametrize("bf16", [False, True])
+def test_shared_routing_is_bit_identical_to_routing_per_call(network_cfg, bf16: bool) -> None:
+    generator = torch.Generator().manual_seed(1)
+    nets = update_networks(network_cfg)
+    obs = random_batch(300, generator).float()
+    next_obs = obs + 0.1 * torch.randn(obs.shape, generator=generator)
+    next_obs[:, LAYOUT.task_id_slice] = obs[:, LAYOUT.task_id_slice]  # the same tasks
+    action = torch.rand(300, 8, generator=generator)
+    autocast = torch.autocast("cpu", dtype=torch.bfloat16) if bf16 else nullcontext()
+    with autocast:
+        per_call = update_outputs(nets, obs, next_obs, action)
+        with shared_routing(obs, next_obs):
+            shared = update_outputs(nets, obs, next_obs, action)
+    assert len(shared) == len(per_call)
+    for a, b in zip(shared, per_call, strict=True):
+        assert torch.equal(a, b)
+
+
+def test_shared_routing_routes_each_batch_once(network_cfg, monkeypatch) -> None:
+    calls = []
+    real = Routes.of
+
+    def counted(obs: torch.Tensor, layout) -> Routes:
+        calls.append(obs)
+        return real(obs, layout)
+
+    monkeypatch.setattr(compositional.Routes, "of", staticmethod(counted))
+    generator = torch.Generator().manual_seed(2)
+    nets = update_networks(network_cfg)
+    obs, other = random_batch(50, generator).float(), random_batch(50, generator).float()
+    next_obs = obs.clone()
+    action = torch.rand(50, 8, generator=generator)
+    with shared_routing(obs, next_obs):
+        update_outputs(nets, obs, next_obs, action)
+        assert len(calls) == 1  # five network calls, one routing
+        nets["value"](other)  # not named as sharing the batch's tasks: routed on its own
+        nets["value"](other)
+        assert len(calls) == 2
+        other[:, LAYOUT.task_id_slice] = obs[:, LAYOUT.task_id_slice]  # changed in place
+        nets["value"](other)
+        assert len(calls) == 3
+        with torch.autocast("cpu", dtype=torch.bfloat16):  # other padding: routed again
+            nets["value"](obs)
+        assert len(calls) == 4
+    nets["value"](obs)  # the block is over: routing per call again
+    nets["value"](obs)
+    assert len(calls) == 6
