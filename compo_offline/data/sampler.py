@@ -2,14 +2,19 @@
 
 Uniform sampling draws rows uniformly over all valid transitions (larger tasks more often);
 balanced sampling draws the same number from every task. The paper's batch is #tasks × 256.
+`TensorSampler` hands the batches to training as float32 tensors on any torch device.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Final
+from typing import TYPE_CHECKING, Any, Final
 
 import numpy as np
+
+if TYPE_CHECKING:  # torch is imported only by the tensor path: `compo --help` never loads it
+    import torch
 
 from compo_offline.data.format import DatasetError
 from compo_offline.data.replay import Replay
@@ -65,13 +70,19 @@ def gather(replay: Replay, rows: np.ndarray, out: Batch | None = None) -> Batch:
     return out
 
 
-def empty_batch(replay: Replay, size: int) -> Batch:
-    """Uninitialised arrays for batches of `size` rows of `replay` (see `gather`'s `out`)."""
+Allocate = Callable[[tuple[int, ...], np.dtype], np.ndarray]
+
+
+def empty_batch(replay: Replay, size: int, allocate: Allocate = np.empty) -> Batch:
+    """Uninitialised arrays for batches of `size` rows of `replay` (see `gather`'s `out`).
+
+    `allocate(shape, dtype)` makes each array (e.g. in pinned memory).
+    """
     fields = {
-        key: np.empty((size, *source.shape[1:]), _dtype(key, source))
+        key: allocate((size, *source.shape[1:]), _dtype(key, source))
         for key, (source, _) in _sources(replay, replay.valid[:0]).items()
     }
-    return Batch(**fields, rows=np.empty(size, replay.valid.dtype))
+    return Batch(**fields, rows=allocate((size,), replay.valid.dtype))
 
 
 class Sampler:
@@ -132,3 +143,63 @@ class Sampler:
     def set_rng_state(self, state: dict[str, Any]) -> None:
         """Continue the draws from a `rng_state()`."""
         self._rng.bit_generator.state = state
+
+
+TENSOR_KEYS: Final = ("observations", "actions", "rewards", "next_observations", "terminals")
+_COLUMNS: Final = ("rewards", "terminals")  # (B,) in a Batch, (B, 1) as tensors
+
+
+def pinned(shape: tuple[int, ...], dtype: np.dtype) -> np.ndarray:
+    """A numpy array in page-locked host memory (CUDA copies from it run asynchronously)."""
+    import torch
+
+    size = int(np.prod(shape, dtype=np.int64)) * np.dtype(dtype).itemsize
+    buffer = torch.empty(size, dtype=torch.uint8, pin_memory=True)
+    return buffer.numpy().view(dtype).reshape(shape)
+
+
+class TensorSampler:
+    """A Sampler's batches as float32 tensors on `device`: `TENSOR_KEYS`, rewards and terminals
+    as (B, 1) columns. The tensors are valid until the next `sample()`.
+
+    Rows are gathered straight into reused host arrays; observations cross to the device in the
+    replay's dtype (float16 halves the copy) and become float32 there. On CUDA the host arrays
+    are pinned and copied with `non_blocking=True`: two sets alternate, and a set is refilled
+    only once a CUDA event says its last copy is done, which in a training loop it always is by
+    then, so sampling never waits for the device. On the CPU the tensors share the arrays.
+    Give it a Sampler made without `reuse` (it keeps its own arrays).
+    """
+
+    def __init__(self, sampler: Sampler, device: torch.device | str = "cpu") -> None:
+        import torch
+
+        self.sampler = sampler
+        self.device = torch.device(device)
+        self._async = self.device.type == "cuda"
+        sets = 2 if self._async else 1
+        allocate: Allocate = pinned if self._async else np.empty
+        self._hosts = [
+            empty_batch(sampler.replay, sampler.batch_size, allocate) for _ in range(sets)
+        ]
+        self._copied: list[Any] = [None] * sets  # a CUDA event per set, once copied from
+        self._turn = 0
+
+    def sample(self) -> dict[str, torch.Tensor]:
+        """Draw one batch, on the device."""
+        import torch
+
+        turn, self._turn = self._turn, (self._turn + 1) % len(self._hosts)
+        if self._copied[turn] is not None:
+            self._copied[turn].synchronize()  # done long ago: the set before last
+        host = gather(self.sampler.replay, self.sampler.rows(), self._hosts[turn])
+        moved = {
+            key: torch.from_numpy(getattr(host, key)).to(self.device, non_blocking=self._async)
+            for key in TENSOR_KEYS
+        }
+        if self._async:
+            self._copied[turn] = torch.cuda.Event()
+            self._copied[turn].record(torch.cuda.current_stream(self.device))
+        tensors = {key: tensor.float() for key, tensor in moved.items()}
+        for key in _COLUMNS:
+            tensors[key] = tensors[key].unsqueeze(1)
+        return tensors

@@ -9,11 +9,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 from synthetic_data import KEYS, concat, episodes, write_task
 
 from compo_offline.data import DatasetError, Sampler, load_tasks
 from compo_offline.data import replay as replay_module
-from compo_offline.data.sampler import gather
+from compo_offline.data.sampler import TENSOR_KEYS, TensorSampler, gather
 from compo_offline.tasks import Task
 
 TASKS = [Task.parse(n) for n in ("IIWA_Box_None_Push", "Jaco_Plate_ObjectWall_Shelf", "Panda_Dumbbell_GoalWall_Trashcan")]  # fmt: skip
@@ -213,3 +214,44 @@ def test_the_generator_state_round_trips_through_json(root: Path) -> None:
     resumed.set_rng_state(state)
     for rows in expected:
         np.testing.assert_array_equal(resumed.sample().rows, rows)
+
+
+def _tensor_batches_equal(tensors: dict, batch) -> None:
+    for key in TENSOR_KEYS:
+        expected = getattr(batch, key).astype(np.float32)
+        if key in ("rewards", "terminals"):
+            expected = expected[:, None]
+        assert tensors[key].dtype == torch.float32, key
+        np.testing.assert_array_equal(tensors[key].cpu().numpy(), expected, err_msg=key)
+
+
+@pytest.mark.parametrize("obs_dtype", ["float32", "float16"])
+def test_tensor_batches_are_the_sampler_batches_as_float32(root: Path, obs_dtype: str) -> None:
+    replay = load_tasks(root, "expert", TASKS, obs_dtype=obs_dtype)
+    fresh, tensors = Sampler(replay, seed=4), TensorSampler(Sampler(replay, seed=4))
+    for _ in range(3):  # the reused host arrays are refilled each time
+        got = tensors.sample()
+        assert got["rewards"].shape == got["terminals"].shape == (768, 1)
+        assert got["observations"].device.type == "cpu"
+        _tensor_batches_equal(got, fresh.sample())
+
+
+def test_tensor_batches_go_to_any_device(root: Path) -> None:
+    replay = load_tasks(root, "expert", TASKS, obs_dtype="float16")
+    got = TensorSampler(Sampler(replay, batch_size=64), torch.device("meta")).sample()
+    assert set(got) == set(TENSOR_KEYS)
+    for key, tensor in got.items():
+        assert tensor.device.type == "meta" and tensor.dtype == torch.float32, key
+    assert got["observations"].shape == (64, 93) and got["terminals"].shape == (64, 1)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_cuda_batches_come_from_pinned_memory_without_waiting(root: Path) -> None:
+    replay = load_tasks(root, "expert", TASKS, obs_dtype="float16")
+    fresh, tensors = Sampler(replay, seed=2), TensorSampler(Sampler(replay, seed=2), "cuda")
+    for host in tensors._hosts:
+        assert torch.from_numpy(host.observations).is_pinned()
+    for _ in range(4):  # both host sets refilled while earlier copies may still run
+        got = tensors.sample()
+        assert got["observations"].device.type == "cuda"
+        _tensor_batches_equal(got, fresh.sample())
