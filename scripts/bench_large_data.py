@@ -31,11 +31,14 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import platform
 import shutil
 import statistics
 import subprocess
 import sys
 import time
+from datetime import date
 from pathlib import Path
 from typing import Any
 
@@ -125,25 +128,281 @@ def generate(root: Path, tasks: list[str], rows: int, keep_free: int) -> None:
     for i, name in enumerate(tasks):
         free = shutil.disk_usage(root).free
         if free < keep_free:
-            sys.exit(f"stopped before {name}: {free / 2**30:.1f} GiB free, keeping "
-                     f"{keep_free / 2**30:.0f} GiB")  # fmt: skip
+            sys.exit(
+                f"stopped before {name}: {free / 2**30:.1f} GiB free, keeping "
+                f"{keep_free / 2**30:.0f} GiB"
+            )
         start = time.perf_counter()
         generate_task(root, name, rows, seed=i)
-        print(f"{i + 1}/{len(tasks)} {name}: {time.perf_counter() - start:.0f} s",
-              file=sys.stderr, flush=True)  # fmt: skip
+        print(
+            f"{i + 1}/{len(tasks)} {name}: {time.perf_counter() - start:.0f} s",
+            file=sys.stderr,
+            flush=True,
+        )
+
+
+# --- measuring: each case in a fresh process ---------------------------------------------------
+
+
+def memory() -> dict[str, int]:
+    """Resident memory of this process now and at its peak, in bytes (Linux /proc)."""
+    fields = {}
+    with open("/proc/self/status", encoding="ascii") as f:
+        for line in f:
+            key, _, value = line.partition(":")
+            if key in ("VmRSS", "VmHWM", "RssAnon", "RssFile"):
+                fields[key] = int(value.split()[0]) * 1024
+    return fields
+
+
+def counters() -> dict[str, float]:
+    """Major page faults and bytes read from storage by this process; memory-stall seconds of the
+    whole machine (PSI `some`, the time some task waited for memory)."""
+    with open("/proc/self/stat", encoding="ascii") as f:
+        majflt = int(f.read().rsplit(")", 1)[1].split()[9])
+    with open("/proc/self/io", encoding="ascii") as f:
+        io = dict(line.split(": ") for line in f.read().splitlines())
+    with open("/proc/pressure/memory", encoding="ascii") as f:
+        some = dict(kv.split("=") for kv in f.readline().split()[1:])
+    return {
+        "majflt": majflt,
+        "read_bytes": int(io["read_bytes"]),
+        "stall_s": int(some["total"]) / 1e6,
+    }
+
+
+def delta(before: dict[str, float]) -> dict[str, float]:
+    """`counters()` now minus `before`."""
+    return {key: value - before[key] for key, value in counters().items()}
+
+
+def cache_files(replay: Any) -> list[str]:
+    """The memory-mapped `.npy` files behind `replay` (none for a replay in RAM)."""
+    arrays = [
+        getattr(replay, k)
+        for k in (
+            "observations",
+            "actions",
+            "rewards",
+            "terminals",
+            "timeouts",
+            "successes",
+            "task_index",
+            "valid",
+        )
+    ]
+    return [a.filename for a in arrays if getattr(a, "filename", None)]
+
+
+def resident(files: list[str]) -> tuple[int, int]:
+    """Bytes of `files` in the page cache (util-linux `fincore`) and their total size."""
+    if not files:
+        return 0, 0
+    done = subprocess.run(
+        ["fincore", "--bytes", "--noheadings", "--raw", "-o", "RES,SIZE", *files],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    pairs = [tuple(map(int, line.split())) for line in done.stdout.splitlines()]
+    return sum(p[0] for p in pairs), sum(p[1] for p in pairs)
+
+
+def evict(files: list[str]) -> None:
+    """Drop these files' clean pages from the page cache (no other file is touched)."""
+    for name in files:
+        fd = os.open(name, os.O_RDONLY)
+        try:
+            os.fdatasync(fd)
+            os.posix_fadvise(fd, 0, 0, os.POSIX_FADV_DONTNEED)
+        finally:
+            os.close(fd)
+
+
+def time_sampling(sampler: Any, batches: int) -> dict[str, float]:
+    """Median, mean and slowest ms per batch over `batches` batches, with the counters' growth."""
+    before, times = counters(), []
+    for _ in range(batches):
+        start = time.perf_counter()
+        sampler.sample()
+        times.append(time.perf_counter() - start)
+    return {
+        "median_ms": statistics.median(times) * 1000,
+        "mean_ms": statistics.fmean(times) * 1000,
+        "max_ms": max(times) * 1000,
+        **delta(before),
+    }
+
+
+def measure_case(spec: dict[str, Any]) -> dict[str, Any]:
+    """One case, in this (fresh) process: load, sample, train (see the module docstring)."""
+    import torch
+
+    from compo_offline.algos import TensorBatch, build_algorithm
+    from compo_offline.config import compose
+    from compo_offline.data import Sampler, load_tasks
+    from compo_offline.data.sampler import TensorSampler
+    from compo_offline.tasks import ACTION_DIM, OBS_DIM
+
+    torch.set_num_threads(1)
+    tasks = selection(spec["tasks"])
+    baseline = memory()["VmRSS"]
+    with open("/proc/self/clear_refs", "w", encoding="ascii") as f:
+        f.write("5")  # VmHWM restarts from here
+    before, start = counters(), time.perf_counter()
+    replay = load_tasks(
+        spec["root"], DATASET, tasks, obs_dtype=spec["obs_dtype"], cache_dir=spec["cache"]
+    )
+    out: dict[str, Any] = {"load_s": time.perf_counter() - start, "load": delta(before)}
+    out["after_load"] = {k: v - baseline for k, v in memory().items() if k != "RssFile"}
+    files = cache_files(replay)
+    out["data_bytes"] = replay.nbytes
+    paper = Sampler(replay, seed=1, reuse=True)  # the paper's batch: #tasks × 256
+    sampler = Sampler(replay, batch_size=spec["batch"], seed=2, reuse=True)
+    sampling = {}
+    if files:  # none of the cache in memory (as after a reboot): every first touch reads disk
+        evict(files)  # the pages are mapped, not yet touched: the kernel can drop them
+        sampling["cold"] = time_sampling(sampler, spec["batches"])
+    sampling["steady"] = time_sampling(sampler, spec["batches"])
+    sampling["paper batch"] = time_sampling(paper, spec["batches"])
+    out["paper_batch"] = paper.batch_size
+    out["sampling"] = sampling
+    cfg = compose("train", [f"algo={spec['algo']}"])
+    torch.manual_seed(0)
+    agent = build_algorithm(cfg, OBS_DIM, ACTION_DIM, torch.device("cpu"))
+    tensors = TensorSampler(Sampler(replay, batch_size=spec["batch"], seed=3))
+    for _ in range(2):  # warm-up
+        agent.update(TensorBatch(**tensors.sample()))
+    before, start = counters(), time.perf_counter()
+    for _ in range(spec["steps"]):
+        agent.update(TensorBatch(**tensors.sample()))
+    seconds = time.perf_counter() - start
+    out["train"] = {"steps_per_s": spec["steps"] / seconds, **delta(before)}
+    end = memory()
+    out["end"] = {k: v - baseline for k, v in end.items() if k != "RssFile"}
+    out["end"]["RssFile"] = end["RssFile"]
+    out["resident_at_end"] = resident(files)
+    return out
+
+
+CASES = ("ram", "mmap-small", "mmap-large")
+
+
+def measure(args: argparse.Namespace) -> dict[str, Any]:
+    """Run the cases one after another, each in a fresh interpreter; watch for the OOM killer."""
+    results: dict[str, Any] = {}
+    for case in CASES:
+        spec = {
+            "root": str(args.data / "data"),
+            "tasks": args.tasks if case == "mmap-large" else args.small,
+            "obs_dtype": args.large_obs_dtype if case == "mmap-large" else "float16",
+            "cache": None if case == "ram" else str(args.data / "cache"),
+            "batch": args.batch,
+            "batches": args.sample_batches,
+            "algo": args.algo,
+            "steps": args.steps,
+        }
+        done = subprocess.run(
+            [
+                sys.executable,
+                __file__,
+                "child",
+                "--data",
+                str(args.data),
+                "--spec",
+                json.dumps(spec),
+            ],
+            capture_output=True,
+            text=True,
+        )
+        if done.returncode:  # -9: killed, by the OOM killer when dmesg says so
+            sys.exit(f"{case}: exit {done.returncode}\n{done.stderr[-3000:]}")
+        results[case] = {**json.loads(done.stdout.strip().splitlines()[-1]), "spec": spec}
+        print(f"# {case}: {json.dumps(results[case])}", file=sys.stderr, flush=True)
+    return results
+
+
+def report(results: dict[str, Any], args: argparse.Namespace) -> None:
+    """Print the two markdown tables of BENCHMARKS.md, ratios against the in-RAM anchor."""
+    anchor = results["ram"]
+    gib = 2**30
+    ram = os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE") / gib
+    print(
+        f"# bench_large_data  {date.today()}  {platform.processor() or platform.machine()}  "
+        f"{os.cpu_count()} CPUs  {ram:.1f}"
+        f" GiB RAM  algo {args.algo}, batch {args.batch:,}, 1 thread"
+    )
+    print(
+        "| case | tasks | obs | data GiB | load s | peak RSS growth: load, end "
+        "| anonymous at end | cache in page cache at end |"
+    )
+    print("|---|---:|---|---:|---:|---:|---:|---:|")
+    for case, r in results.items():
+        spec, end = r["spec"], r["end"]
+        res, size = r["resident_at_end"]
+        cached = f"{res / gib:.2f} of {size / gib:.2f} GiB" if size else "—"
+        print(
+            f"| {case} | {spec['tasks']} | {spec['obs_dtype']} | {r['data_bytes'] / gib:.2f} | "
+            f"{r['load_s']:.0f} | {r['after_load']['VmHWM'] / gib:.2f} / "
+            f"{end['VmHWM'] / gib:.2f} GiB | "
+            f"{end['RssAnon'] / gib:.2f} GiB | {cached} |"
+        )
+    print()
+    print(
+        f"| case | sampling ms / {args.batch:,}, steady (× anchor) | cold cache (first "
+        f"{args.sample_batches}): ms, major faults, MiB read per batch "
+        "| paper batch (#tasks × 256): ms | train steps/s (× anchor) "
+        "| major faults / train step | memory stall s (machine) |"
+    )
+    print("|---|---:|---:|---:|---:|---:|---:|")
+    base_ms = anchor["sampling"]["steady"]["median_ms"]
+    base_rate = anchor["train"]["steps_per_s"]
+    n = args.sample_batches
+    for case, r in results.items():
+        s, t = r["sampling"], r["train"]
+        cold = s.get("cold")
+        cold_cell = (
+            f"{cold['median_ms']:.1f} (mean {cold['mean_ms']:.1f}), {cold['majflt'] / n:,.0f}, "
+            f"{cold['read_bytes'] / n / 2**20:,.1f}"
+            if cold
+            else "— (in RAM)"
+        )
+        stall = sum(x["stall_s"] for x in s.values()) + t["stall_s"]
+        warm = s["steady"]["median_ms"]
+        print(
+            f"| {case} | {warm:.2f} ({base_ms / warm:.2f}×) "
+            f"| {cold_cell} | {s['paper batch']['median_ms']:.2f} ({r['paper_batch']:,}) | "
+            f"{t['steps_per_s']:.3g} ({t['steps_per_s'] / base_rate:.2f}×) | "
+            f"{t['majflt'] / args.steps:,.0f} | {stall:.1f} |"
+        )
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=(__doc__ or "").splitlines()[0])
-    parser.add_argument("step", choices=("generate", "measure", "clean"))
+    parser.add_argument("step", choices=("generate", "measure", "clean", "child"))
     parser.add_argument("--data", type=Path, required=True, help="folder for data and caches")
     parser.add_argument("--tasks", type=int, default=64)
     parser.add_argument("--rows", type=int, default=1_000_000)
     parser.add_argument("--keep-free-gib", type=float, default=15.0)
+    parser.add_argument("--small", type=int, default=8, help="tasks of the in-RAM anchor")
+    parser.add_argument("--large-obs-dtype", choices=("float16", "float32"), default="float16")
+    parser.add_argument("--batch", type=int, default=8192)
+    parser.add_argument("--sample-batches", type=int, default=50)
+    parser.add_argument("--algo", default="iql")
+    parser.add_argument("--steps", type=int, default=30, help="timed train steps a case")
+    parser.add_argument("--json", type=Path, help="also write the raw results here")
+    parser.add_argument("--spec", help=argparse.SUPPRESS)  # a case, for `child`
     args = parser.parse_args()
     if args.step == "generate":
         keep = int(args.keep_free_gib * 2**30)
         generate(args.data / "data", selection(args.tasks), args.rows, keep)
+    elif args.step == "child":
+        print(json.dumps(measure_case(json.loads(args.spec))))
+    elif args.step == "measure":
+        results = measure(args)
+        if args.json:
+            args.json.write_text(json.dumps(results, indent=1))
+        report(results, args)
     elif args.step == "clean":
         shutil.rmtree(args.data)
 
