@@ -7,13 +7,17 @@ bytes a row for the task index and `valid`; rows are read straight into place.
 
 For data larger than RAM, `cache_dir` converts the selection once into uncompressed `.npy`
 files (written block by block after a free-disk check) and memory-maps them: the kernel pages
-rows in and out, so resident memory stays well below the data size.
+rows in and out, so resident memory stays well below the data size. The maps are marked for
+random access (no read-ahead: a batch's rows are scattered, and read-ahead around each missing
+row would read megabytes to use a few hundred bytes); a cache that fits in the memory available
+is first read through once, sequentially, so that sampling then finds every row in memory.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+import mmap
 import os
 import shutil
 from abc import ABC, abstractmethod
@@ -346,9 +350,27 @@ def _cached(sources: Sequence[Source], cache_dir: Path, obs_dtype: str, progress
     if not (folder / MANIFEST).is_file():
         _build_cache(sources, folder, obs_dtype, progress)
     manifest = json.loads((folder / MANIFEST).read_text())
-    keys = (*STORED_KEYS, *_INDEX_KEYS)
-    arrays = {key: np.load(folder / f"{key}.npy", mmap_mode="r") for key in keys}
+    paths = [folder / f"{key}.npy" for key in (*STORED_KEYS, *_INDEX_KEYS)]
+    _warm(paths)
+    arrays = {path.stem: np.load(path, mmap_mode="r") for path in paths}
+    for array in arrays.values():
+        array._mmap.madvise(mmap.MADV_RANDOM)
     return _replay(arrays, sources, np.asarray(manifest["rows"]), np.asarray(manifest["valid"]))
+
+
+WARM_BLOCK: Final = 16 << 20
+
+
+def _warm(paths: Sequence[Path]) -> None:
+    """Read `paths` once, in order, when they fit in the memory available now (page cache)."""
+    available = available_memory()
+    if available is None or sum(p.stat().st_size for p in paths) > available:
+        return
+    buffer = bytearray(WARM_BLOCK)
+    for path in paths:
+        with open(path, "rb", buffering=0) as f:
+            while f.readinto(buffer):
+                pass
 
 
 def _build_cache(sources: Sequence[Source], folder: Path, obs_dtype: str, progress: bool) -> None:

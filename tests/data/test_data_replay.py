@@ -131,6 +131,38 @@ def test_the_cache_is_memory_mapped_equal_and_built_once(
     np.testing.assert_array_equal(again.observations, full.observations)
 
 
+def _map_flags(path: str) -> set[str]:
+    """The VmFlags of this process's mapping of `path` (/proc/self/smaps)."""
+    with open("/proc/self/smaps", encoding="ascii", errors="replace") as f:
+        lines = f.read().splitlines()
+    for i, line in enumerate(lines):
+        if line.endswith(" " + path):
+            flags = next(x for x in lines[i + 1 :] if x.startswith("VmFlags:"))
+            return set(flags.split()[1:])
+    raise AssertionError(f"{path} is not mapped")
+
+
+@pytest.mark.parametrize("fits", [True, False])
+def test_the_cache_is_mapped_for_random_access_and_read_once_when_it_fits(
+    root: Path, monkeypatch: pytest.MonkeyPatch, fits: bool
+) -> None:
+    load_tasks(root, "expert", TASKS, cache_dir=root / "cache")  # built
+    read: list[str] = []
+    real_open = open
+
+    def counting_open(path: object, *args: object, **kwargs: object) -> object:
+        read.append(Path(str(path)).name)
+        return real_open(path, *args, **kwargs)  # type: ignore[call-overload]
+
+    monkeypatch.setattr(replay_module, "open", counting_open, raising=False)
+    monkeypatch.setattr(replay_module, "available_memory", lambda: 2**40 if fits else 1000)
+    mapped = load_tasks(root, "expert", TASKS, cache_dir=root / "cache")
+    assert sorted(read) == (
+        sorted(f"{k}.npy" for k in (*KEYS, "task_index", "valid")) if fits else []
+    )
+    assert "rr" in _map_flags(str(mapped.observations.filename))  # madvise(MADV_RANDOM)
+
+
 def test_the_cache_checks_free_disk_first(root: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     usage = namedtuple("usage", "total used free")
     monkeypatch.setattr(shutil, "disk_usage", lambda path: usage(2**40, 2**40, 2**20))
