@@ -37,6 +37,7 @@ anchors on this machine class: d3rlpy 2.8.1 BC 69 / 4.8 / 0.65 at 1024 / 8192 / 
 Usage: .venv/bin/python scripts/bench_train.py [--quick] [--batches 1024 8192 57344]
            [--algos bc iql cp_bc cp_iql] [--d3rlpy-python /tmp/d3venv/bin/python]
            [--seconds 5] [--tasks 32] [--rows-per-task 25000] [--random-tasks] [--json FILE]
+           [--device cuda]
 The results table goes to stdout, progress to stderr. Only numpy and torch are imported at the
 top: the d3rlpy side runs in an interpreter without this project.
 """
@@ -489,13 +490,15 @@ def update_mms(agent: Any, counts: dict[str, list[int]], batch: int) -> list[tup
     return mms + forward_mms(policy) + backward_mms(policy)
 
 
-def time_mms(mms: list[tuple[int, int, int]], dtype: torch.dtype, repeats: int) -> float:
+def time_mms(
+    mms: list[tuple[int, int, int]], dtype: torch.dtype, repeats: int, device: str = "cpu"
+) -> float:
     """Median seconds of the matmul sequence as bare `torch.mm` calls (one warm-up run)."""
     operands = {
         s: (
-            torch.randn(s[0], s[1], dtype=dtype),
-            torch.randn(s[1], s[2], dtype=dtype),
-            torch.empty(s[0], s[2], dtype=dtype),
+            torch.randn(s[0], s[1], dtype=dtype, device=device),
+            torch.randn(s[1], s[2], dtype=dtype, device=device),
+            torch.empty(s[0], s[2], dtype=dtype, device=device),
         )
         for s in set(mms)
     }
@@ -504,6 +507,8 @@ def time_mms(mms: list[tuple[int, int, int]], dtype: torch.dtype, repeats: int) 
     def run() -> None:
         for a, b, c in calls:
             torch.mm(a, b, out=c)
+        if device != "cpu":
+            torch.cuda.synchronize()
 
     run()
     times = []
@@ -514,10 +519,10 @@ def time_mms(mms: list[tuple[int, int, int]], dtype: torch.dtype, repeats: int) 
     return statistics.median(times)
 
 
-def peak_gflops(dtype: torch.dtype) -> float:
+def peak_gflops(dtype: torch.dtype, device: str = "cpu") -> float:
     """GFLOP/s of a 2048³ torch.mm with one thread (median of 5)."""
     n = 2048
-    seconds = time_mms([(n, n, n)], dtype, 5)
+    seconds = time_mms([(n, n, n)], dtype, 5, device)
     return 2 * n**3 / seconds / 1e9
 
 
@@ -560,20 +565,20 @@ def measure_ours(
     from compo_offline.train import _to_tensors
 
     cfg = compose("train", [f"algo={algo}"])
-    cpu = torch.device("cpu")
+    device = torch.device(args.device)
     timing = timing_for(batch, args.quick, args.seconds)
     out: dict[str, dict[str, float] | None] = {}
     cases = ["fp32", "bf16"] + (["masked"] if algo.startswith("cp_") else [])
     for case in cases:
         torch.manual_seed(args.seed)
         with masked_reference() if case == "masked" else nullcontext():
-            agent = build_algorithm(cfg, OBS_DIM, ACTION_DIM, cpu)
+            agent = build_algorithm(cfg, OBS_DIM, ACTION_DIM, device)
         sampler = Sampler(replay, batch_size=batch, seed=args.seed, reuse=True)
-        autocast = torch.autocast("cpu", dtype=torch.bfloat16, enabled=case == "bf16")
+        autocast = torch.autocast(device.type, dtype=torch.bfloat16, enabled=case == "bf16")
 
         def step(agent: Any = agent, sampler: Any = sampler, autocast: Any = autocast) -> None:
             with autocast:
-                agent.update(_to_tensors(sampler.sample(), cpu))
+                agent.update(_to_tensors(sampler.sample(), device))
 
         out[case] = measure(step, timing)
         rate = out[case]["steps_per_s"]  # type: ignore[index]
@@ -586,8 +591,8 @@ def measure_ours(
     out["floor"] = {
         "gflop": sum(2 * m * k * n for m, k, n in mms) / 1e9,
         "mm_calls": len(mms),
-        "fp32_s": time_mms(mms, torch.float32, repeats),
-        "bf16_s": time_mms(mms, torch.bfloat16, repeats),
+        "fp32_s": time_mms(mms, torch.float32, repeats, args.device),
+        "bf16_s": time_mms(mms, torch.bfloat16, repeats, args.device),
         "padding": padding_factor(counts) if algo.startswith("cp_") else 1.0,
     }
     return out
@@ -653,7 +658,7 @@ def report(
         if d3
         else f"d3rlpy: {info['d3rlpy_note']}"
     )
-    print(f"# bench_train  {date.today()}  {machine()}")
+    print(f"# bench_train  {date.today()}  {machine()}  ours on {args.device}")
     print(
         f"# python {platform.python_version()}  torch {torch.__version__}  "
         f"numpy {np.__version__}  threads 1  {d3_words}"
@@ -750,6 +755,7 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
         "--random-tasks", action="store_true", help="a seeded random draw, not balanced tasks"
     )
     parser.add_argument("--json", type=Path, help="also write the raw results here")
+    parser.add_argument("--device", default="cpu", help="torch device of our agents (d3rlpy: cpu)")
     parser.add_argument("--d3rlpy-child", help=argparse.SUPPRESS)  # JSON spec, in the d3rlpy venv
     args = parser.parse_args(argv)
     if args.quick and args.rows_per_task == parser.get_default("rows_per_task"):
@@ -797,7 +803,10 @@ def main(argv: Sequence[str] | None = None) -> None:
         digest = checksum(arrays)
         replay = build_replay(arrays, tasks)
         hello = worker.ready() if worker else None  # its data is built: nothing else runs now
-        peak = {"fp32": peak_gflops(torch.float32), "bf16": peak_gflops(torch.bfloat16)}
+        peak = {
+            "fp32": peak_gflops(torch.float32, args.device),
+            "bf16": peak_gflops(torch.bfloat16, args.device),
+        }
         reference_check = {
             algo: check_reference(compose("train", [f"algo={algo}"]), replay, args.seed)
             for algo in args.algos
