@@ -3,8 +3,8 @@
 Step 1, `generate`: writes `--tasks` × `--rows` synthetic rows with the project's writer (gzip
 HDF5 in the published layout, 500-step episodes, a fifth ending early on a terminal). The rows
 look like CompoSuite's: the obstacle and goal poses and the one-hot task ids are constant within
-an episode, everything else moves on a smooth random walk (so gzip compresses them about as much
-as real data). Resumable: a finished task is skipped, an unfinished one continues after its
+an episode, everything else moves on a smooth random walk (gzip stores them in about 0.6 of
+their raw size). Resumable: a finished task is skipped, an unfinished one continues after its
 last complete episode (each episode is drawn from its own seed).
 
 Step 2, `measure`: each case in a fresh process, the same run:
@@ -14,10 +14,13 @@ Step 2, `measure`: each case in a fresh process, the same run:
 - `mmap-large`: all the tasks through the cache (float16: the cache itself may fit in the page
   cache of an idle machine; float32 with `--large-obs-dtype float32`: it cannot).
 
-Each records the load (or convert) time, peak RSS (VmHWM) and anonymous memory (RssAnon) after
-loading and after training, the sampling ms per batch (the paper's #tasks × 256 rows, and the
-train batch), the major page faults while sampling, and full `compo train` steps/s (sample,
-tensors, update) of an agent at `--batch` rows, against the anchor as ratios.
+A cache built by an earlier run is first dropped from the page cache (as after a reboot). Each
+case records the load (or convert) time, how much of the cache is in the page cache, peak RSS
+(VmHWM) and anonymous memory (RssAnon), the sampling ms per batch (the train batch, then the
+paper's #tasks × 256 rows) with the major page faults and bytes read, and full `compo train`
+steps/s (`TensorSampler` batches, `agent.update`) at `--batch` rows, against the anchor as
+ratios. Last, the cache's pages are dropped again and sampling is timed once more: what each
+batch costs when other memory use has pushed the cache out (page-cache pressure).
 
 Step 3, `clean`: removes the data and the caches.
 
@@ -249,6 +252,9 @@ def measure_case(spec: dict[str, Any]) -> dict[str, Any]:
     baseline = memory()["VmRSS"]
     with open("/proc/self/clear_refs", "w", encoding="ascii") as f:
         f.write("5")  # VmHWM restarts from here
+    cache = Path(spec["cache"]) if spec["cache"] else None
+    known = sorted(cache.glob("*/*.npy")) if cache else []
+    evict([str(p) for p in known])  # a cache built earlier starts out of memory, as after a reboot
     before, start = counters(), time.perf_counter()
     replay = load_tasks(
         spec["root"], DATASET, tasks, obs_dtype=spec["obs_dtype"], cache_dir=spec["cache"]
@@ -256,14 +262,12 @@ def measure_case(spec: dict[str, Any]) -> dict[str, Any]:
     out: dict[str, Any] = {"load_s": time.perf_counter() - start, "load": delta(before)}
     out["after_load"] = {k: v - baseline for k, v in memory().items() if k != "RssFile"}
     files = cache_files(replay)
+    out["converted"] = bool(files) and Path(files[0]) not in known
+    out["resident_after_load"] = resident(files)
     out["data_bytes"] = replay.nbytes
     paper = Sampler(replay, seed=1, reuse=True)  # the paper's batch: #tasks × 256
     sampler = Sampler(replay, batch_size=spec["batch"], seed=2, reuse=True)
-    sampling = {}
-    if files:  # none of the cache in memory (as after a reboot): every first touch reads disk
-        evict(files)  # the pages are mapped, not yet touched: the kernel can drop them
-        sampling["cold"] = time_sampling(sampler, spec["batches"])
-    sampling["steady"] = time_sampling(sampler, spec["batches"])
+    sampling = {"after load": time_sampling(sampler, spec["batches"])}
     sampling["paper batch"] = time_sampling(paper, spec["batches"])
     out["paper_batch"] = paper.batch_size
     out["sampling"] = sampling
@@ -278,6 +282,9 @@ def measure_case(spec: dict[str, Any]) -> dict[str, Any]:
         agent.update(TensorBatch(**tensors.sample()))
     seconds = time.perf_counter() - start
     out["train"] = {"steps_per_s": spec["steps"] / seconds, **delta(before)}
+    if files:  # pages pushed out (by other memory use): each first touch reads the disk again
+        evict(files)  # only pages not mapped by this process, i.e. those not touched yet
+        sampling["evicted"] = time_sampling(sampler, spec["batches"])
     end = memory()
     out["end"] = {k: v - baseline for k, v in end.items() if k != "RssFile"}
     out["end"]["RssFile"] = end["RssFile"]
@@ -291,7 +298,7 @@ CASES = ("ram", "mmap-small", "mmap-large")
 def measure(args: argparse.Namespace) -> dict[str, Any]:
     """Run the cases one after another, each in a fresh interpreter; watch for the OOM killer."""
     results: dict[str, Any] = {}
-    for case in CASES:
+    for case in args.cases:
         spec = {
             "root": str(args.data / "data"),
             "tasks": args.tasks if case == "mmap-large" else args.small,
@@ -329,51 +336,54 @@ def report(results: dict[str, Any], args: argparse.Namespace) -> None:
     ram = os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE") / gib
     print(
         f"# bench_large_data  {date.today()}  {platform.processor() or platform.machine()}  "
-        f"{os.cpu_count()} CPUs  {ram:.1f}"
-        f" GiB RAM  algo {args.algo}, batch {args.batch:,}, 1 thread"
+        f"{os.cpu_count()} CPUs  {ram:.1f} GiB RAM  algo {args.algo}, batch {args.batch:,}, "
+        "1 thread"
     )
     print(
-        "| case | tasks | obs | data GiB | load s | peak RSS growth: load, end "
-        "| anonymous at end | cache in page cache at end |"
+        "| case | tasks | obs | data GiB | load s | cache in page cache after load, at end "
+        "| peak RSS growth: load, end | anonymous at end |"
     )
     print("|---|---:|---|---:|---:|---:|---:|---:|")
     for case, r in results.items():
         spec, end = r["spec"], r["end"]
-        res, size = r["resident_at_end"]
-        cached = f"{res / gib:.2f} of {size / gib:.2f} GiB" if size else "—"
+        load = f"{r['load_s']:.0f}" + (" (converted)" if r.get("converted") else "")
+        cached = "—"
+        if r["resident_at_end"][1]:
+            size = r["resident_at_end"][1] / gib
+            cached = (
+                f"{r['resident_after_load'][0] / gib:.1f}, "
+                f"{r['resident_at_end'][0] / gib:.1f} of {size:.1f} GiB"
+            )
         print(
             f"| {case} | {spec['tasks']} | {spec['obs_dtype']} | {r['data_bytes'] / gib:.2f} | "
-            f"{r['load_s']:.0f} | {r['after_load']['VmHWM'] / gib:.2f} / "
-            f"{end['VmHWM'] / gib:.2f} GiB | "
-            f"{end['RssAnon'] / gib:.2f} GiB | {cached} |"
+            f"{load} | {cached} | {r['after_load']['VmHWM'] / gib:.2f}, "
+            f"{end['VmHWM'] / gib:.2f} GiB | {end['RssAnon'] / gib:.2f} GiB |"
         )
     print()
+    n = args.sample_batches
     print(
-        f"| case | sampling ms / {args.batch:,}, steady (× anchor) | cold cache (first "
-        f"{args.sample_batches}): ms, major faults, MiB read per batch "
-        "| paper batch (#tasks × 256): ms | train steps/s (× anchor) "
-        "| major faults / train step | memory stall s (machine) |"
+        f"| case | sampling ms / {args.batch:,} after load (× anchor) | major faults, MiB read "
+        f"per batch | paper batch (#tasks × 256): ms | train steps/s (× anchor) | major faults "
+        f"/ train step | after evicting the cache: ms, major faults, MiB read per batch |"
     )
     print("|---|---:|---:|---:|---:|---:|---:|")
-    base_ms = anchor["sampling"]["steady"]["median_ms"]
+    base_ms = anchor["sampling"]["after load"]["median_ms"]
     base_rate = anchor["train"]["steps_per_s"]
-    n = args.sample_batches
     for case, r in results.items():
         s, t = r["sampling"], r["train"]
-        cold = s.get("cold")
+        first, cold = s["after load"], s.get("evicted")
         cold_cell = (
-            f"{cold['median_ms']:.1f} (mean {cold['mean_ms']:.1f}), {cold['majflt'] / n:,.0f}, "
-            f"{cold['read_bytes'] / n / 2**20:,.1f}"
+            f"{cold['median_ms']:.0f} (mean {cold['mean_ms']:.0f}), "
+            f"{cold['majflt'] / n:,.0f}, {cold['read_bytes'] / n / 2**20:,.1f}"
             if cold
             else "— (in RAM)"
         )
-        stall = sum(x["stall_s"] for x in s.values()) + t["stall_s"]
-        warm = s["steady"]["median_ms"]
         print(
-            f"| {case} | {warm:.2f} ({base_ms / warm:.2f}×) "
-            f"| {cold_cell} | {s['paper batch']['median_ms']:.2f} ({r['paper_batch']:,}) | "
+            f"| {case} | {first['median_ms']:.1f} ({base_ms / first['median_ms']:.2f}×) | "
+            f"{first['majflt'] / n:,.0f}, {first['read_bytes'] / n / 2**20:,.1f} | "
+            f"{s['paper batch']['median_ms']:.1f} ({r['paper_batch']:,}) | "
             f"{t['steps_per_s']:.3g} ({t['steps_per_s'] / base_rate:.2f}×) | "
-            f"{t['majflt'] / args.steps:,.0f} | {stall:.1f} |"
+            f"{t['majflt'] / args.steps:,.0f} | {cold_cell} |"
         )
 
 
@@ -391,6 +401,7 @@ def main() -> None:
     parser.add_argument("--algo", default="iql")
     parser.add_argument("--steps", type=int, default=30, help="timed train steps a case")
     parser.add_argument("--json", type=Path, help="also write the raw results here")
+    parser.add_argument("--cases", nargs="+", choices=CASES, default=list(CASES))
     parser.add_argument("--spec", help=argparse.SUPPRESS)  # a case, for `child`
     args = parser.parse_args()
     if args.step == "generate":
