@@ -2,7 +2,8 @@
 
 Files live at `<root>/<dataset>/<Robot>_<Object>_<Obstacle>_<Objective>/data.hdf5`, with a
 `meta.json` beside those this project writes (`layout` lists the published variants it reads).
-Training loads tasks with `load_tasks` into one `Replay` and draws batches with a `Sampler`;
+Training loads tasks with `load_tasks` into one `Replay` and draws batches with a `Sampler`
+(as tensors on the training device through a `TensorSampler`);
 collection writes with a `DatasetWriter`; `verify_path`, `run_data_info` and
 `run_data_export` back `compo data verify|info|export`.
 """
@@ -12,7 +13,7 @@ from compo_offline.data.format import DatasetError, Problem
 from compo_offline.data.info import run_data_info
 from compo_offline.data.layout import DATASETS, canonical_dataset, find_task_file, task_dir
 from compo_offline.data.replay import Replay, load_tasks
-from compo_offline.data.sampler import PER_TASK_BATCH, Batch, Sampler
+from compo_offline.data.sampler import PER_TASK_BATCH, Batch, Sampler, TensorSampler
 from compo_offline.data.verify import Verification, verify_path
 from compo_offline.data.writer import DatasetWriter
 
@@ -25,6 +26,7 @@ __all__ = [
     "Problem",
     "Replay",
     "Sampler",
+    "TensorSampler",
     "Verification",
     "canonical_dataset",
     "find_task_file",
