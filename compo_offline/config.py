@@ -43,39 +43,14 @@ class RunPaths:
 
 @dataclass
 class DatasetConfig:
-    name: str = "expert"  # dataset type: expert, medium, warmstart, medium-replay, random
-    folder: str = "expert"  # folder below data.root
+    name: str = "expert"  # a dataset of compo_offline/datasets.py: expert, medium, warmstart...
+    folder: str | None = None  # below data.root: set from the dataset table, never given
 
 
 @dataclass
 class SamplingConfig:
     name: str = "uniform"  # uniform, compositional, restricted or smallscale
     expert_dataset: str | None = None  # compositional: where the expert tasks' data comes from
-
-
-@dataclass
-class BCConfig:
-    kind: str = "bc"
-    learning_rate: float = 1e-3
-    adam_betas: list[float] = field(default_factory=lambda: [0.9, 0.999])
-    adam_eps: float = 1e-8
-    steps: int = 50_000  # gradient updates
-
-
-@dataclass
-class IQLConfig:
-    kind: str = "iql"
-    actor_learning_rate: float = 3e-4
-    critic_learning_rate: float = 3e-4  # also the value function's
-    adam_betas: list[float] = field(default_factory=lambda: [0.9, 0.999])
-    adam_eps: float = 1e-8
-    gamma: float = 0.99
-    tau: float = 0.005  # soft target update rate
-    n_critics: int = 2
-    expectile: float = 0.7
-    weight_temp: float = 3.0  # advantage weight exp(weight_temp * A)
-    max_weight: float = 100.0  # clip of the advantage weight
-    steps: int = 300_000  # gradient updates
 
 
 @dataclass
@@ -275,12 +250,40 @@ SCHEMAS: Final[dict[str, type[SharedConfig]]] = {
     "demo": DemoConfig,
 }
 
-# Group nodes whose schema depends on the chosen option: key -> (discriminator, options).
+# Group nodes whose schema depends on the chosen option: key -> (discriminator, options). The
+# `algo` options are the registered algorithms' config dataclasses (`algo_schemas`).
 OPTION_SCHEMAS: Final[dict[str, tuple[str, dict[str, type]]]] = {
-    "algo": ("kind", {"bc": BCConfig, "iql": IQLConfig}),
     "network": ("name", {"mlp": MLPNetworkConfig, "compositional": CompositionalNetworkConfig}),
     "behaviour": ("kind", {"ppo": PPOConfig, "sac": SACConfig, "scripted": ScriptedConfig}),
 }
+
+# The commands whose config reads `algo`: only these import the algorithms (and torch) to type it;
+# elsewhere (`compo split` must start without torch) the node stays empty.
+ALGO_COMMANDS: Final = ("train", "eval")
+ALGO_SCHEMA_GROUP: Final = "schema/algo"  # conf/algo/<name>.yaml: optional /schema/algo@_here_
+
+
+def algo_schemas() -> dict[str, type]:
+    """The config dataclass of every registered algorithm, by `algo.kind`."""
+    from compo_offline.algos import algorithms
+
+    return {name: spec.config for name, spec in algorithms().items()}
+
+
+def register_schemas(command: str) -> None:
+    """Put the algorithms' dataclasses in Hydra's ConfigStore when `command` reads `algo`.
+
+    Each conf/algo YAML extends its dataclass through its defaults list, so every default is
+    written once, in the dataclass, and `algo.<key>=` overrides find their keys while composing.
+    """
+    if command not in ALGO_COMMANDS:
+        return
+    from hydra.core.config_store import ConfigStore
+
+    store = ConfigStore.instance()
+    for name, schema in algo_schemas().items():
+        store.store(group=ALGO_SCHEMA_GROUP, name=name, node=schema)
+
 
 _DEVICE = re.compile(r"^(auto|cpu|cuda(:\d+)?|mps)$")
 
@@ -292,6 +295,7 @@ def compose(command: str, overrides: Sequence[str] = ()) -> DictConfig:
     """Compose, type-check and validate the config of `command` with Hydra `overrides`."""
     if command not in COMMANDS:
         raise ConfigError(f"no config for command {command!r}; valid: {', '.join(COMMANDS)}")
+    check_debug(command, overrides)
     return typed_config(command, _hydra_compose(command, list(overrides)))
 
 
@@ -302,8 +306,24 @@ def typed_config(command: str, raw: DictConfig) -> DictConfig:
         with open_dict(raw):
             del raw["hydra"]
     cfg = _typed(command, raw)
+    _set_dataset_folder(cfg)
     validate(cfg, command)
     return cfg
+
+
+def _set_dataset_folder(cfg: DictConfig) -> None:
+    """`dataset.folder` from the dataset table: the YAML names the dataset, the table its folder."""
+    from compo_offline.datasets import NAMES, find_dataset
+
+    found = find_dataset(cfg.dataset.name)
+    if found is None or found.name != cfg.dataset.name:
+        raise ConfigError(f"dataset.name={cfg.dataset.name!r}; valid: {', '.join(NAMES)}")
+    if cfg.dataset.folder not in (None, found.folder):
+        raise ConfigError(
+            f"dataset.folder={cfg.dataset.folder!r}: the folder of dataset {found.name} is "
+            f"{found.folder}; choose the data with dataset= and data.root="
+        )
+    cfg.dataset.folder = found.folder
 
 
 def launcher_yaml(command: str, overrides: Sequence[str] = ()) -> str:
@@ -325,6 +345,7 @@ def _hydra_compose(command: str, overrides: list[str], *, with_hydra: bool = Fal
             raise ConfigError(f"not an override: {override!r}; write key=value, e.g. seed=3")
     if GlobalHydra.instance().is_initialized():
         GlobalHydra.instance().clear()
+    register_schemas(command)
     try:
         with initialize_config_dir(config_dir=str(conf_dir()), version_base="1.3"):
             return hydra_compose(
@@ -399,7 +420,14 @@ def _one_line(message: str) -> str:
 
 def _typed(command: str, raw: DictConfig) -> DictConfig:
     schema = OmegaConf.structured(SCHEMAS[command])
-    for key, (discriminator, options) in OPTION_SCHEMAS.items():
+    # As plain data: a `+algo.<typo>=` that Hydra forced into a schema node must fail the merge.
+    plain = OmegaConf.create(OmegaConf.to_container(raw, resolve=False))
+    assert isinstance(plain, DictConfig)
+    raw = plain
+    option_schemas = dict(OPTION_SCHEMAS)
+    if command in ALGO_COMMANDS:
+        option_schemas["algo"] = ("kind", algo_schemas())
+    for key, (discriminator, options) in option_schemas.items():
         node = raw.get(key)
         if node is None:
             continue
@@ -475,6 +503,59 @@ def validate(cfg: DictConfig, command: str) -> None:
                 f"network.modules must be exactly {', '.join(COMPOSITIONAL_CHAIN)}; "
                 f"got {', '.join(sorted(modules))}"
             )
+
+
+# --- debug presets ------------------------------------------------------------------------------
+
+_DEBUG_GROUP: Final = "debug"
+
+
+def debug_options(command: str) -> list[str]:
+    """The `debug=` presets that apply to `command`: those setting only keys its config has.
+
+    Every command's defaults offer the group, but `smoke` sizes a collection (tasks,
+    transitions_per_task): elsewhere its keys would be unknown, so it is not offered there.
+    """
+    base = _hydra_compose(command, [])
+    return [name for name, keys in _debug_presets().items() if not _absent_keys(base, keys)]
+
+
+def check_debug(command: str, overrides: Sequence[str]) -> None:
+    """One line for a `debug=` preset that does not apply to `command`, naming those that do."""
+    presets = _debug_presets()
+    for override in overrides:
+        key, _, name = override.partition("=")
+        if key.lstrip("+") != _DEBUG_GROUP or name not in presets:
+            continue  # another key, or no such preset: Hydra names the valid ones
+        absent = _absent_keys(_hydra_compose(command, []), presets[name])
+        if absent:
+            valid = ", ".join(debug_options(command)) or "none"
+            raise ConfigError(
+                f"debug={name} does not apply to compo {command}: it sets {', '.join(absent)}, "
+                f"which compo {command} does not have; debug presets here: {valid}"
+            )
+
+
+def _debug_presets() -> dict[str, list[str]]:
+    """Each debug preset's dotted leaf keys (a preset is `# @package _global_` overrides)."""
+    presets = {}
+    for path in sorted((conf_dir() / _DEBUG_GROUP).glob("*.yaml")):
+        node = OmegaConf.load(path)
+        assert isinstance(node, DictConfig)
+        plain = OmegaConf.to_container(node)
+        assert isinstance(plain, dict)
+        presets[path.stem] = _leaf_keys({k: v for k, v in plain.items() if k != "defaults"})
+    return presets
+
+
+def _leaf_keys(node: Any, prefix: str = "") -> list[str]:
+    if isinstance(node, dict) and node:
+        return [leaf for k, v in node.items() for leaf in _leaf_keys(v, f"{prefix}{k}.")]
+    return [prefix.rstrip(".")]
+
+
+def _absent_keys(base: DictConfig, keys: list[str]) -> list[str]:
+    return [k for k in keys if OmegaConf.select(base, k, default=_ABSENT) is _ABSENT]
 
 
 # --- value ranges -------------------------------------------------------------------------------

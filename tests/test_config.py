@@ -55,10 +55,11 @@ def test_every_option_of_every_group_composes(group: str) -> None:
     "preset", ["debug=tiny", *(f"experiment={o}" for o in options("experiment"))]
 )
 def test_presets_compose_with_every_command(command: str, preset: str) -> None:
-    compose(command, [preset])
+    # restricted sweeps its elements; a single run names one
+    compose(command, [preset, *(["element=IIWA"] if preset == "experiment=restricted" else [])])
 
 
-# The commands each debug preset is for; elsewhere the schema rejects its keys.
+# The commands each debug preset is for; the others are not offered it.
 DEBUG_TARGETS = {"tiny": COMMANDS, "smoke": ("collect",)}
 
 
@@ -68,8 +69,28 @@ def test_debug_presets_only_override_existing_keys(preset: str) -> None:
         if command in DEBUG_TARGETS[preset]:
             assert key_paths(compose(command, [f"debug={preset}"])) == key_paths(compose(command))
         else:
-            with pytest.raises(ConfigError, match="unknown config key"):
+            with pytest.raises(ConfigError) as err:
                 compose(command, [f"debug={preset}"])
+            assert str(err.value).startswith(f"debug={preset} does not apply to compo {command}")
+
+
+@pytest.mark.parametrize("command", COMMANDS)
+def test_each_command_is_offered_the_debug_presets_that_apply(command: str) -> None:
+    from compo_offline.config import debug_options
+
+    offered = [p for p, targets in DEBUG_TARGETS.items() if command in targets]
+    assert debug_options(command) == sorted(offered)
+
+
+def test_a_debug_preset_that_does_not_apply_names_what_it_sets_and_those_that_do() -> None:
+    with pytest.raises(ConfigError) as err:
+        compose("train", ["debug=smoke"])
+    assert str(err.value) == (
+        "debug=smoke does not apply to compo train: it sets tasks, transitions_per_task, which "
+        "compo train does not have; debug presets here: tiny"
+    )
+    with pytest.raises(ConfigError, match="unknown debug 'huge'; valid: smoke, tiny"):
+        compose("train", ["debug=huge"])
 
 
 @pytest.mark.parametrize("algo", options("algo"))
@@ -125,7 +146,7 @@ def test_datasets_map_to_store_folders() -> None:
 @pytest.mark.parametrize(
     ("overrides", "message"),
     [
-        (["algo=sac"], "unknown algo 'sac'; valid: bc, cp_bc, cp_iql, iql"),
+        (["algo=sac"], "unknown algo 'sac'; valid: awac, bc, cp_awac, cp_bc, cp_cql, cp_iql, cp_td3bc, cql, iql, td3bc"),
         (["dataset=replay"], "unknown dataset 'replay'; valid: expert, medium, medium-replay, random, scripted, warmstart"),
         (["seeed=1"], "unknown config key 'seeed'; valid: "),
         (["+seeed=1"], "unknown config key 'seeed'; valid: "),
@@ -138,7 +159,7 @@ def test_datasets_map_to_store_folders() -> None:
         (["element=IIWA"], "element=IIWA applies only to sampling=restricted or smallscale, not uniform"),
         (["sampling=smallscale", "element=Pnada"], "unknown element 'Pnada'"),
         (["device=gpu"], "device='gpu'; valid: auto, cpu, cuda"),
-        (["algo.kind=cql"], "algo.kind='cql' is not known; valid: bc, iql"),
+        (["algo.kind=sac"], "algo.kind='sac' is not known; valid: awac, bc, cql, iql, td3bc"),
         (["network=compositional", "+network.modules.gripper={hidden: [1]}"], "network.modules must be exactly"),
     ],
 )  # fmt: skip
@@ -202,3 +223,23 @@ def test_the_schema_knows_the_networks_activations() -> None:
     from compo_offline.networks.compositional import ACTIVATIONS as BUILT
 
     assert set(ACTIVATIONS) == set(BUILT)
+
+
+def test_the_paths_group_holds_the_data_and_run_folders() -> None:
+    assert compose("train", ["paths=default"]) == compose("train")
+    moved = compose("collect", ["data.root=/d", "paths.runs=/r"])
+    assert (moved.data.root, moved.paths.runs) == ("/d", "/r")
+    with pytest.raises(ConfigError, match="unknown paths 'cluster'; valid: default"):
+        compose("train", ["paths=cluster"])
+
+
+@pytest.mark.parametrize("command", ["collect", "train", "eval"])
+def test_hydra_folders_lie_below_paths_runs(command: str) -> None:
+    from hydra import compose as hydra_compose
+    from hydra import initialize_config_dir
+
+    with initialize_config_dir(config_dir=str(conf_dir()), job_name=command, version_base="1.3"):
+        cfg = hydra_compose(command, ["paths.runs=/r"], return_hydra_config=True)
+    sweep, run = str(cfg.hydra.sweep.dir), str(cfg.hydra.run.dir)
+    assert sweep.startswith(f"/r/sweeps/{command}/20") and run.startswith(f"/r/hydra/{command}/")
+    assert cfg.hydra.job.chdir is False
