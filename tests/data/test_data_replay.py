@@ -9,11 +9,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 from synthetic_data import KEYS, concat, episodes, write_task
 
 from compo_offline.data import DatasetError, Sampler, load_tasks
 from compo_offline.data import replay as replay_module
-from compo_offline.data.sampler import gather
+from compo_offline.data.sampler import TENSOR_KEYS, TensorSampler, gather
 from compo_offline.tasks import Task
 
 TASKS = [Task.parse(n) for n in ("IIWA_Box_None_Push", "Jaco_Plate_ObjectWall_Shelf", "Panda_Dumbbell_GoalWall_Trashcan")]  # fmt: skip
@@ -130,6 +131,38 @@ def test_the_cache_is_memory_mapped_equal_and_built_once(
     np.testing.assert_array_equal(again.observations, full.observations)
 
 
+def _map_flags(path: str) -> set[str]:
+    """The VmFlags of this process's mapping of `path` (/proc/self/smaps)."""
+    with open("/proc/self/smaps", encoding="ascii", errors="replace") as f:
+        lines = f.read().splitlines()
+    for i, line in enumerate(lines):
+        if line.endswith(" " + path):
+            flags = next(x for x in lines[i + 1 :] if x.startswith("VmFlags:"))
+            return set(flags.split()[1:])
+    raise AssertionError(f"{path} is not mapped")
+
+
+@pytest.mark.parametrize("fits", [True, False])
+def test_the_cache_is_mapped_for_random_access_and_read_once_when_it_fits(
+    root: Path, monkeypatch: pytest.MonkeyPatch, fits: bool
+) -> None:
+    load_tasks(root, "expert", TASKS, cache_dir=root / "cache")  # built
+    read: list[str] = []
+    real_open = open
+
+    def counting_open(path: object, *args: object, **kwargs: object) -> object:
+        read.append(Path(str(path)).name)
+        return real_open(path, *args, **kwargs)  # type: ignore[call-overload]
+
+    monkeypatch.setattr(replay_module, "open", counting_open, raising=False)
+    monkeypatch.setattr(replay_module, "available_memory", lambda: 2**40 if fits else 1000)
+    mapped = load_tasks(root, "expert", TASKS, cache_dir=root / "cache")
+    assert sorted(read) == (
+        sorted(f"{k}.npy" for k in (*KEYS, "task_index", "valid")) if fits else []
+    )
+    assert "rr" in _map_flags(str(mapped.observations.filename))  # madvise(MADV_RANDOM)
+
+
 def test_the_cache_checks_free_disk_first(root: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     usage = namedtuple("usage", "total used free")
     monkeypatch.setattr(shutil, "disk_usage", lambda path: usage(2**40, 2**40, 2**20))
@@ -213,3 +246,44 @@ def test_the_generator_state_round_trips_through_json(root: Path) -> None:
     resumed.set_rng_state(state)
     for rows in expected:
         np.testing.assert_array_equal(resumed.sample().rows, rows)
+
+
+def _tensor_batches_equal(tensors: dict, batch) -> None:
+    for key in TENSOR_KEYS:
+        expected = getattr(batch, key).astype(np.float32)
+        if key in ("rewards", "terminals"):
+            expected = expected[:, None]
+        assert tensors[key].dtype == torch.float32, key
+        np.testing.assert_array_equal(tensors[key].cpu().numpy(), expected, err_msg=key)
+
+
+@pytest.mark.parametrize("obs_dtype", ["float32", "float16"])
+def test_tensor_batches_are_the_sampler_batches_as_float32(root: Path, obs_dtype: str) -> None:
+    replay = load_tasks(root, "expert", TASKS, obs_dtype=obs_dtype)
+    fresh, tensors = Sampler(replay, seed=4), TensorSampler(Sampler(replay, seed=4))
+    for _ in range(3):  # the reused host arrays are refilled each time
+        got = tensors.sample()
+        assert got["rewards"].shape == got["terminals"].shape == (768, 1)
+        assert got["observations"].device.type == "cpu"
+        _tensor_batches_equal(got, fresh.sample())
+
+
+def test_tensor_batches_go_to_any_device(root: Path) -> None:
+    replay = load_tasks(root, "expert", TASKS, obs_dtype="float16")
+    got = TensorSampler(Sampler(replay, batch_size=64), torch.device("meta")).sample()
+    assert set(got) == set(TENSOR_KEYS)
+    for key, tensor in got.items():
+        assert tensor.device.type == "meta" and tensor.dtype == torch.float32, key
+    assert got["observations"].shape == (64, 93) and got["terminals"].shape == (64, 1)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_cuda_batches_come_from_pinned_memory_without_waiting(root: Path) -> None:
+    replay = load_tasks(root, "expert", TASKS, obs_dtype="float16")
+    fresh, tensors = Sampler(replay, seed=2), TensorSampler(Sampler(replay, seed=2), "cuda")
+    for host in tensors._hosts:
+        assert torch.from_numpy(host.observations).is_pinned()
+    for _ in range(4):  # both host sets refilled while earlier copies may still run
+        got = tensors.sample()
+        assert got["observations"].device.type == "cuda"
+        _tensor_batches_equal(got, fresh.sample())
