@@ -273,20 +273,6 @@ def _check_batch_memory(batch_size: int, opts: Any) -> None:
         )
 
 
-def _to_tensors(batch: Any, device: torch.device) -> TensorBatch:
-    def tensor(x: np.ndarray, column: bool = False) -> torch.Tensor:
-        t = torch.from_numpy(x).to(device, non_blocking=True).float()
-        return t.unsqueeze(1) if column else t
-
-    return TensorBatch(
-        observations=tensor(batch.observations),
-        actions=tensor(batch.actions),
-        rewards=tensor(batch.rewards, column=True),
-        next_observations=tensor(batch.next_observations),
-        terminals=tensor(batch.terminals, column=True),
-    )
-
-
 def run_train(cfg: Any, *, resume: bool = False, progress: bool = True) -> TrainResult:
     """Train the configured agent; see the module docstring for what the run directory holds."""
     from compo_offline.data import find_task_file
@@ -325,7 +311,8 @@ def _train(
 ) -> TrainResult:
     from tqdm import tqdm
 
-    from compo_offline.data import Sampler, load_tasks
+    from compo_offline.data import Sampler, TensorSampler, load_tasks
+    from compo_offline.networks.compositional import shared_routing
 
     opts = cfg.train
     resume = resume and (directory / CHECKPOINT).exists()  # killed before its first: start over
@@ -347,9 +334,8 @@ def _train(
             f"observations have {replay.observations.shape[1]} dims; training needs {OBS_DIM}"
         )
     batch_size = len(replay.tasks) * opts.batch_per_task
-    sampler = Sampler(
-        replay, batch_size=batch_size, balanced=opts.balanced, seed=cfg.seed, reuse=True
-    )
+    sampler = Sampler(replay, batch_size=batch_size, balanced=opts.balanced, seed=cfg.seed)
+    batches = TensorSampler(sampler, device)
     torch.manual_seed(cfg.seed)
     agent = build_algorithm(cfg, OBS_DIM, ACTION_DIM, device, compile_networks=opts.compile)
     step = _load_checkpoint(directory, agent, sampler, device) if resume else 0
@@ -364,8 +350,10 @@ def _train(
     with _stop_between_updates() as stop:
         try:
             while step < opts.steps:
-                with autocast:
-                    losses = agent.update(_to_tensors(sampler.sample(), device))
+                batch = TensorBatch(**batches.sample())
+                # every compositional network of the update routes the batch's tasks once
+                with autocast, shared_routing(batch.observations, batch.next_observations):
+                    losses = agent.update(batch)
                 bad = {k: v for k, v in losses.items() if not math.isfinite(v)}
                 if bad:
                     raise TrainingError(
