@@ -22,19 +22,18 @@ from __future__ import annotations
 import contextlib
 import sys
 from collections.abc import Callable
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Final
 
 import numpy as np
 
+from compo_offline.behaviour.recording import Recorder, check_free_disk
 from compo_offline.errors import ReportedError, UserError
-from compo_offline.io import DiskFull, check_free_space
+from compo_offline.io import DiskFull
 from compo_offline.procs import describe_exit
 from compo_offline.splits import load_task_list
-from compo_offline.tasks import ACTION_DIM, OBS_DIM, Task, all_tasks, parse_tasks
+from compo_offline.tasks import Task, all_tasks, parse_tasks
 
-BYTES_PER_ROW: Final = 400  # ~0.4 GB per 1M rows while writing (raw parts + the assembled file)
 COLLECTORS: Final = {
     "warmstart": "sac",
     "expert": "ppo",
@@ -53,56 +52,6 @@ class CollectionError(UserError):
 
 class WorkerDied(ReportedError):
     """A collection worker died without a report (killed, out of memory); names its task."""
-
-
-_KEYS: Final = ("observations", "actions", "rewards", "terminals", "timeouts", "successes")
-
-
-@dataclass
-class _Recorder:
-    """Turns a stream of transitions into whole episodes for a writer, and shows progress."""
-
-    writer: Any  # DatasetWriter
-    bar: Any  # tqdm
-    rows: dict[str, list[Any]] = field(default_factory=lambda: {k: [] for k in _KEYS})
-    episodes: int = 0
-    successes: int = 0
-
-    def record(
-        self, obs: np.ndarray, action: np.ndarray, reward: float, terminated: bool,
-        truncated: bool, info: dict[str, Any],
-    ) -> None:  # fmt: skip
-        """One transition with the action as executed; an episode end writes the episode."""
-        timeout = truncated and not terminated  # the published convention
-        row = (obs, np.clip(action, -1.0, 1.0), reward, terminated, timeout, info.get("success"))
-        for key, value in zip(_KEYS, row, strict=True):
-            self.rows[key].append(value)
-        self.bar.update(1)
-        if terminated or truncated:
-            self._write(cut=False)
-
-    def finish(self) -> None:
-        """Write the unfinished episode, cut with a timeout at its last row (budget reached)."""
-        if self.rows["rewards"]:
-            self._write(cut=True)
-
-    def _write(self, cut: bool) -> None:
-        arrays = {
-            "observations": np.asarray(self.rows["observations"], np.float32).reshape(-1, OBS_DIM),
-            "actions": np.asarray(self.rows["actions"], np.float32).reshape(-1, ACTION_DIM),
-            "rewards": np.asarray(self.rows["rewards"], np.float32),
-            "terminals": np.asarray(self.rows["terminals"], bool),
-            "timeouts": np.asarray(self.rows["timeouts"], bool),
-            "successes": np.asarray(self.rows["successes"], bool),
-        }
-        if cut:
-            arrays["timeouts"][-1] = True
-        self.writer.add_episode(**arrays)
-        self.episodes += 1
-        self.successes += int(arrays["successes"].any())
-        rate = self.successes / self.episodes
-        self.bar.set_postfix(episodes=self.episodes, success=f"{rate:.0%}")
-        self.rows = {k: [] for k in _KEYS}
 
 
 def resolve_tasks(spec: Any) -> list[Task]:
@@ -132,12 +81,6 @@ def shard_tasks(tasks: list[Task], shard: int, shards: int) -> list[Task]:
     return tasks[shard::shards]
 
 
-def check_free_disk(root: Path, rows: int) -> None:
-    """Stop before writing when the projected size (~0.4 GB per 1M rows) does not fit."""
-    root.mkdir(parents=True, exist_ok=True)
-    check_free_space(root, rows * BYTES_PER_ROW, f"{rows:,} rows")
-
-
 def _config_dict(node: Any) -> dict[str, Any]:
     from omegaconf import OmegaConf
 
@@ -157,7 +100,7 @@ def _record_task(
     task: Task,
     policy: dict[str, Any],
     config: dict[str, Any],
-    drive: Callable[[Any, _Recorder], None],
+    drive: Callable[[Any, Recorder], None],
     progress: bool,
 ) -> Path:
     """Open the env and the task's writer, let `drive(env, recorder)` step it, finish the file."""
@@ -169,7 +112,7 @@ def _record_task(
     with DatasetWriter(
         cfg.data.root, cfg.dataset.name, task, policy=policy, config=config, fresh=True
     ) as writer:
-        recorder = _Recorder(writer, bar)
+        recorder = Recorder(_adder(writer), bar)
         try:
             drive(env, recorder)
             recorder.finish()
@@ -198,7 +141,7 @@ def collect_warmstart_task(cfg: Any, task: Task, seed: int, progress: bool = Tru
         "actions": "sampled (uniform for the first start_steps), clipped to [-1, 1] as executed",
     }
 
-    def drive(env: Any, recorder: _Recorder) -> None:
+    def drive(env: Any, recorder: Recorder) -> None:
         train_sac(
             env,
             sac_cfg,
@@ -223,7 +166,7 @@ def collect_snapshot_task(
     actor, log_std = load_snapshot(snapshot.path)
     generator = torch.Generator().manual_seed(seed)
 
-    def drive(env: Any, recorder: _Recorder) -> None:
+    def drive(env: Any, recorder: Recorder) -> None:
         obs, _ = env.reset(seed=seed)
         for _ in range(int(cfg.transitions_per_task)):
             with torch.no_grad():
@@ -279,7 +222,6 @@ def collect_scripted_tasks(
     from compo_offline.envs import VectorEnv
 
     budget, noise = int(cfg.transitions_per_task), float(cfg.behaviour.noise)
-    quiet = tqdm(disable=True)
     paths: list[Path] = []
     for lo in range(0, len(jobs), SCRIPTED_POOL):
         chunk = jobs[lo : lo + SCRIPTED_POOL]
@@ -297,7 +239,7 @@ def collect_scripted_tasks(
                 ))
                 for task, seed in chunk
             ]  # fmt: skip
-            recorders = [_Recorder(writer, quiet) for writer in writers]
+            recorders = [Recorder(_adder(writer)) for writer in writers]
             env_kwargs = {"horizon": cfg.env.horizon, "reward_shaping": cfg.env.reward_shaping}
             pool = stack.enter_context(VectorEnv(tasks, num_workers=workers, env_kwargs=env_kwargs))
             try:
@@ -325,6 +267,11 @@ def collect_scripted_tasks(
                 raise
         bar.close()
     return paths
+
+
+def _adder(writer: Any) -> Callable[[dict[str, np.ndarray]], None]:
+    """A recorder's `on_episode` that adds the episode to `writer`."""
+    return lambda episode: writer.add_episode(**episode)
 
 
 def _warn(message: str) -> None:

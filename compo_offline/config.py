@@ -121,6 +121,7 @@ class PPOConfig:
     success_window: int = 10  # a task's success: its last this many training episodes
     record_replay: bool = True  # keep each task's transitions until its medium target
     stop_when_reached: bool = True  # stop once every task reached every target
+    envs_per_task: int = 1  # envs stepping each task, each its share of the task's epoch steps
     network: Any = None  # the actor-critic's network config (compositional)
     checkpoint: str | None = None  # collect from this agent instead of training one
     threads: int | None = None  # torch threads of the update (None: one per usable CPU)
@@ -531,6 +532,7 @@ _RANGES: Final[tuple[tuple[Callable[[Any], bool], str, tuple[str, ...]], ...]] =
         "algo.steps", "algo.n_critics", "behaviour.steps", "behaviour.batch_size",
         "behaviour.replay_size", "behaviour.update_every", "behaviour.steps_per_epoch",
         "behaviour.train_pi_iters", "behaviour.train_v_iters", "behaviour.success_window",
+        "behaviour.envs_per_task",
     )),
     (_optional_positive, "null or >= 1", (
         "train.eval_every", "train.threads", "behaviour.threads",

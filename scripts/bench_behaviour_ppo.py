@@ -24,7 +24,8 @@ import gymnasium
 import numpy as np
 import torch
 
-from compo_offline.behaviour.ppo import MultiTaskPPO, train_ppo
+from compo_offline.behaviour.ppo import MultiTaskPPO, train_epochs
+from compo_offline.behaviour.recording import Recorder
 from compo_offline.config import MLPNetworkConfig, PPOConfig
 from compo_offline.envs.vector import VectorEnv
 from compo_offline.tasks import all_tasks
@@ -55,45 +56,34 @@ def run_seed(seed: int, steps: int, log_std: float) -> dict[str, Any]:
     net = MLPNetworkConfig(hidden_sizes=[64, 64], activation="tanh")
     returns: list[float] = []
     first_hit: list[int] = []
-    state = {"ret": 0.0, "step": 0}
+    steps_done = {"n": 0}
 
-    def on_transition(
-        i: int, obs: Any, act: Any, r: float, term: bool, trunc: bool, info: Any
-    ) -> None:
-        state["step"] += 1
-        state["ret"] += r
-        if term or trunc:
-            returns.append(state["ret"])
-            state["ret"] = 0.0
-            if not first_hit and len(returns) >= 10 and np.mean(returns[-10:]) >= TARGET:
-                first_hit.append(int(state["step"]))
-
-    def on_epoch(epoch: int, stats: dict[str, Any]) -> None:
-        last10 = np.mean(returns[-10:]) if returns else float("nan")
-        hit = first_hit[0] if first_hit else None
-        print(
-            f"seed {seed} steps {stats['steps']} last-10 {last10:.1f} first ≥ {TARGET:g}: {hit} "
-            f"({time.perf_counter() - start:.0f} s)",
-            file=sys.stderr,
-            flush=True,
-        )
+    def on_episode(episode: dict[str, np.ndarray]) -> None:
+        steps_done["n"] += len(episode["rewards"])  # steps of finished episodes
+        returns.append(float(episode["rewards"].sum()))
+        if not first_hit and len(returns) >= 10 and np.mean(returns[-10:]) >= TARGET:
+            first_hit.append(steps_done["n"])
 
     start = time.perf_counter()
+    recorder = Recorder(on_episode)
     with VectorEnv([all_tasks()[0].name], num_workers=1, env_fn=inverted_pendulum) as pool:
         agent = MultiTaskPPO(cfg, net, 4, 1, "cpu", seed=seed)
-        train_ppo(
-            pool,
-            agent,
-            cfg,
-            total_steps=steps,
-            seed=seed,
-            on_transition=on_transition,
-            on_epoch=on_epoch,
-            progress=False,
-        )
+        epochs = train_epochs(pool, agent, 4000, task_ids=[0], seed=seed, recorders=[recorder])
+        for epoch in epochs:
+            last10 = np.mean(returns[-10:]) if returns else float("nan")
+            hit = first_hit[0] if first_hit else None
+            done = (epoch.index + 1) * 4000
+            print(
+                f"seed {seed} steps {done} last-10 {last10:.1f} first ≥ {TARGET:g}: {hit} "
+                f"({time.perf_counter() - start:.0f} s)",
+                file=sys.stderr,
+                flush=True,
+            )
+            if done >= steps:
+                break
     return {
         "seed": seed,
-        "steps": state["step"],
+        "steps": steps_done["n"],
         "last10": float(np.mean(returns[-10:])) if returns else float("nan"),
         "first": first_hit[0] if first_hit else None,
         "seconds": time.perf_counter() - start,

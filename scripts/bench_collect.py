@@ -9,8 +9,14 @@ throughput: `compo collect --dataset expert` collection from one snapshot (stoch
 writer with fsync per episode) in env steps/s with workers=1 and workers=2 over 4 tasks, next to
 the bare env.step rate of the same tasks in one process (the anchor).
 
+speed: the PPO run's whole-run env steps/s (`PPORun.train`, the curve's settings, each run in a
+fresh process) of this checkout, with `behaviour.envs_per_task` 1 and `--envs-per-task`, against
+the same run of an older checkout (`--anchor-tree`, e.g. a `git worktree` of the commit to beat),
+and the bare `env.step` rate of the same pool (random actions, same tasks and workers).
+
     .venv/bin/python scripts/bench_collect.py curve --steps 200000 --png docs/ppo_4task_curve.png
     .venv/bin/python scripts/bench_collect.py throughput --rows 5000
+    .venv/bin/python scripts/bench_collect.py speed --steps 48000 --anchor-tree ../main-cb93ec0
 """
 
 from __future__ import annotations
@@ -19,7 +25,10 @@ import argparse
 import csv
 import datetime
 import json
+import os
 import platform
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -165,6 +174,79 @@ def throughput(args: argparse.Namespace) -> None:
         print(f"| collect expert, workers={workers} | {rate:.0f} | {rate / anchor:.2f}x |")
 
 
+# Runs one PPO training in the checkout on sys.path and prints its wall time (spawn-safe).
+RUN_PPO = """
+import json, sys, time
+from compo_offline.behaviour.ppo_run import PPORun
+from compo_offline.config import compose
+from compo_offline.tasks import Task
+
+if __name__ == "__main__":
+    cfg = compose("collect", json.loads(sys.argv[1]))
+    run = PPORun(cfg, [Task.parse(t) for t in cfg.tasks])
+    start = time.perf_counter()
+    run.train(progress=False)
+    print(json.dumps({"seconds": time.perf_counter() - start, "steps": run.steps}))
+"""
+
+
+def timed_run(tree: Path, overrides: list[str]) -> dict[str, float]:
+    """Wall time and env steps of one PPO run of the checkout `tree`, in a fresh interpreter."""
+    env = {**os.environ, "PYTHONPATH": str(tree)}
+    out = subprocess.run(
+        [sys.executable, "-c", RUN_PPO, json.dumps(overrides)],
+        cwd=tree, env=env, capture_output=True, text=True, check=False,
+    )  # fmt: skip
+    if out.returncode:
+        raise SystemExit(f"the PPO run in {tree} failed:\n{out.stderr[-3000:]}")
+    result: dict[str, float] = json.loads(out.stdout.strip().splitlines()[-1])
+    return result
+
+
+def bare_rate(tasks: list[str], workers: int, steps: int) -> float:
+    """env.step rate (steps/s, all envs together) of a pool of `tasks`, random actions."""
+    from compo_offline.envs import VectorEnv
+
+    with VectorEnv(tasks, num_workers=workers) as pool:
+        pool.reset(seed=0)
+        rng = np.random.default_rng(0)
+        shape = (pool.num_envs, *pool.single_action_space.shape)
+        pool.step(rng.uniform(-1, 1, shape))  # numba compile outside the timing
+        start = time.perf_counter()
+        for _ in range(steps // pool.num_envs):
+            pool.step(rng.uniform(-1, 1, shape))
+        return (steps // pool.num_envs) * pool.num_envs / (time.perf_counter() - start)
+
+
+def speed(args: argparse.Namespace) -> None:
+    root = Path(tempfile.mkdtemp(prefix="bench-ppo-speed-"))
+    here = Path(__file__).resolve().parent.parent
+    base = ["dataset=expert", f"tasks=[{','.join(TASKS)}]", f"behaviour.steps={args.steps}",
+            "behaviour.success_targets.medium=2.0", f"workers={args.workers}",
+            "seed=0"]  # fmt: skip
+    runs: list[tuple[str, Path, list[str], int]] = []
+    if args.anchor_tree:
+        runs.append(("anchor: " + args.anchor_label, Path(args.anchor_tree).resolve(), [], 1))
+    runs.append(("this checkout", here, ["behaviour.envs_per_task=1"], 1))
+    if args.envs_per_task > 1:
+        k = args.envs_per_task
+        runs.append(
+            (f"this checkout, envs_per_task={k}", here, [f"behaviour.envs_per_task={k}"], k)
+        )
+    print(f"# {datetime.date.today()} {platform.processor() or platform.machine()}, "
+          f"{os.cpu_count()} CPUs, {args.steps} steps, workers={args.workers}")  # fmt: skip
+    print("| run | wall s | env steps/s | × anchor | × bare env.step (same pool) |")
+    print("|---|---:|---:|---:|---:|")
+    anchor = None
+    for i, (label, tree, extra, k) in enumerate(runs):
+        result = timed_run(tree, [*base, f"paths.runs={root / f'run{i}'}", *extra])
+        rate = result["steps"] / result["seconds"]
+        anchor = anchor or rate
+        bare = bare_rate([t for t in TASKS for _ in range(k)], args.workers, args.bare_steps)
+        print(f"| {label} | {result['seconds']:.0f} | {rate:.0f} | {rate / anchor:.2f} | "
+              f"{rate / bare:.2f} (bare {bare:.0f}) |", flush=True)  # fmt: skip
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="bench")  # none: both, with their defaults
@@ -175,6 +257,13 @@ def main() -> None:
     c.add_argument("--threads", type=int, default=1, help="torch threads of the PPO update")
     c.add_argument("--random-episodes", type=int, default=10)
     c.add_argument("--png", default="docs/ppo_4task_curve.png")
+    s = sub.add_parser("speed")
+    s.add_argument("--steps", type=int, default=48_000)
+    s.add_argument("--workers", type=int, default=2)
+    s.add_argument("--envs-per-task", type=int, default=4)
+    s.add_argument("--anchor-tree", help="an older checkout to time the same run with")
+    s.add_argument("--anchor-label", default="cb93ec0")
+    s.add_argument("--bare-steps", type=int, default=8000)
     t = sub.add_parser("throughput")
     t.add_argument("--rows", type=int, default=5000)
     args = parser.parse_args()
@@ -182,7 +271,7 @@ def main() -> None:
         throughput(parser.parse_args(["throughput"]))
         curve(parser.parse_args(["curve"]))
     else:
-        {"curve": curve, "throughput": throughput}[args.bench](args)
+        {"curve": curve, "throughput": throughput, "speed": speed}[args.bench](args)
 
 
 if __name__ == "__main__":

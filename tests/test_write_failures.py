@@ -15,8 +15,8 @@ import pytest
 from typer.testing import CliRunner
 
 from compo_offline import io
+from compo_offline.behaviour.recording import check_free_disk
 from compo_offline.cli import app
-from compo_offline.collect import check_free_disk
 from compo_offline.data import DatasetWriter
 from compo_offline.data.writer import PARTIAL, _row_bytes
 from compo_offline.io import DiskFull

@@ -5,16 +5,23 @@ value loss: mean_tasks mean_t (V(s_t) - R_t)²; GAE-λ advantages (Schulman et a
 
 One actor and one separate critic of the same structure serve every task. The MPI original runs
 one process per task and averages gradients, so each task weighs the same: here every loss is the
-mean over tasks of the task's own mean, and advantages are normalised over all tasks together. The
-Gaussian policy has a fixed, non-learned log-std (spec §7.2).
+mean over tasks of the task's own mean, and advantages are normalised over all tasks together.
+Spread over ranks (`distributed.py`), each rank's loss is the sum of its tasks' means divided by
+the number of tasks of all ranks, and the gradients and statistics are summed over the ranks:
+the same losses and steps as one process holding every task. Policy steps are full-batch with
+the original's early stop once the mean approx-KL passes 1.5 × target_kl, then full-batch value
+steps. The Gaussian policy has a fixed, non-learned log-std (spec §7.2).
+
+`train_epochs` is the training loop, rollout → GAE → update, one epoch per item it yields.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import sys
+import itertools
 import time
-from collections.abc import Callable
+from collections import Counter
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -24,26 +31,13 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from torch import nn
 
+from compo_offline.behaviour.distributed import Ranks
+from compo_offline.behaviour.grouped import GroupedBatch
+from compo_offline.behaviour.recording import Recorder, step_info
 from compo_offline.config import PPOConfig
 from compo_offline.envs.vector import VectorEnv, single_torch_thread
 from compo_offline.networks import build_network
 from compo_offline.tasks import HORIZON
-
-TransitionFn = Callable[[int, np.ndarray, np.ndarray, float, bool, bool, dict[str, Any]], None]
-EpochFn = Callable[[int, dict[str, Any]], bool | None]  # True stops training
-
-
-@dataclass
-class PPOBuffer:
-    """One epoch of on-policy rows of all tasks, flattened; `task` is each row's task index."""
-
-    observations: torch.Tensor  # (N, obs_dim)
-    actions: torch.Tensor  # (N, action_dim) sampled (unclipped) actions
-    log_probs: torch.Tensor  # (N,) log π_old(a|s)
-    advantages: torch.Tensor  # (N,) raw GAE-λ advantages
-    returns: torch.Tensor  # (N,) discounted rewards-to-go, bootstrapped
-    task: torch.Tensor  # (N,) long
-
 
 # --- loss functions --------------------------------------------------------------------------
 
@@ -75,38 +69,36 @@ def gae(
     return advantages, returns
 
 
-def task_mean(values: torch.Tensor, task: torch.Tensor, num_tasks: int) -> torch.Tensor:
-    """Mean over the tasks present of each task's mean of `values` (equal task weighting)."""
+def task_means(values: torch.Tensor, task: torch.Tensor, num_tasks: int) -> torch.Tensor:
+    """(num_tasks,) each task's mean of `values` over its rows (every task has rows)."""
     sums = torch.zeros(num_tasks, dtype=values.dtype, device=values.device)
-    sums = sums.index_add(0, task, values)
     counts = torch.bincount(task, minlength=num_tasks).to(values.dtype)
-    present = counts > 0
-    return (sums[present] / counts[present]).mean()
+    return sums.index_add(0, task, values) / counts
 
 
-def ppo_clip_loss(
+def ppo_clip_losses(
     log_probs: torch.Tensor,
     old_log_probs: torch.Tensor,
     advantages: torch.Tensor,
     task: torch.Tensor,
     num_tasks: int,
     clip_ratio: float,
-) -> tuple[torch.Tensor, dict[str, float]]:
-    """Clipped surrogate loss and the task-mean approx-KL E[log π_old - log π] and clip fraction."""
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Per task: the clipped surrogate loss, approx-KL E[log π_old - log π] and clip fraction."""
     ratio = torch.exp(log_probs - old_log_probs)
     clipped = torch.clamp(ratio, 1 - clip_ratio, 1 + clip_ratio) * advantages
-    loss = -task_mean(torch.min(ratio * advantages, clipped), task, num_tasks)
+    loss = -task_means(torch.min(ratio * advantages, clipped), task, num_tasks)
     with torch.no_grad():
-        kl = task_mean(old_log_probs - log_probs, task, num_tasks)
-        clip_frac = task_mean(((ratio - 1).abs() > clip_ratio).float(), task, num_tasks)
-    return loss, {"approx_kl": float(kl), "clip_frac": float(clip_frac)}
+        kl = task_means(old_log_probs - log_probs, task, num_tasks)
+        clip_frac = task_means(((ratio - 1).abs() > clip_ratio).float(), task, num_tasks)
+    return loss, kl, clip_frac
 
 
-def value_loss(
+def value_losses(
     values: torch.Tensor, returns: torch.Tensor, task: torch.Tensor, num_tasks: int
 ) -> torch.Tensor:
-    """Task-mean squared error of V(s) to the rewards-to-go."""
-    return task_mean((values - returns) ** 2, task, num_tasks)
+    """Per task: the mean squared error of V(s) to the rewards-to-go."""
+    return task_means((values - returns) ** 2, task, num_tasks)
 
 
 def gaussian_log_prob(
@@ -118,6 +110,24 @@ def gaussian_log_prob(
 
 
 # --- agent -----------------------------------------------------------------------------------
+
+
+@dataclass
+class PPOBuffer:
+    """One epoch of on-policy rows of this rank's tasks; `task` is each row's task index."""
+
+    observations: torch.Tensor  # (N, obs_dim)
+    actions: torch.Tensor  # (N, action_dim) sampled (unclipped) actions
+    log_probs: torch.Tensor  # (N,) log π_old(a|s)
+    advantages: torch.Tensor  # (N,) raw GAE-λ advantages
+    returns: torch.Tensor  # (N,) discounted rewards-to-go, bootstrapped
+    task: torch.Tensor  # (N,) long, 0 .. num_tasks - 1, every one present
+    num_tasks: int
+
+    def to(self, device: torch.device) -> PPOBuffer:
+        """The same rows on `device`."""
+        tensors = [f.name for f in dataclasses.fields(self) if f.name != "num_tasks"]
+        return dataclasses.replace(self, **{k: getattr(self, k).to(device) for k in tensors})
 
 
 def _ppo_network_cfg(network_cfg: Any, activation: str) -> DictConfig:
@@ -180,91 +190,102 @@ class MultiTaskPPO:
         self.log_std = fixed_log_std(cfg, action_dim).to(self.device)
         self.pi_optimizer = torch.optim.Adam(self.actor.parameters(), lr=cfg.pi_lr)
         self.v_optimizer = torch.optim.Adam(self.critic.parameters(), lr=cfg.vf_lr)
-        self.generator = torch.Generator().manual_seed(seed)  # CPU: same samples on any device
 
-    def _obs(self, obs: npt.ArrayLike | torch.Tensor) -> torch.Tensor:
+    def batch(self, obs: npt.ArrayLike | torch.Tensor) -> GroupedBatch:
+        """Observations on the agent's device, grouped for repeated network calls."""
         if isinstance(obs, torch.Tensor):
-            return obs.to(self.device, torch.float32)
-        return torch.as_tensor(np.asarray(obs), dtype=torch.float32, device=self.device)
+            return GroupedBatch(obs.to(self.device, torch.float32))
+        return GroupedBatch(
+            torch.as_tensor(np.asarray(obs), dtype=torch.float32, device=self.device)
+        )
 
     @torch.no_grad()
     def explore(
-        self, obs: npt.ArrayLike | torch.Tensor
+        self, batch: GroupedBatch, noise: npt.NDArray[np.floating[Any]]
     ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32], npt.NDArray[np.float32]]:
-        """Sampled (unclipped) actions, their log-probabilities and V(obs) for a batch."""
-        x = self._obs(obs)
-        action, mean = sample_actions(self.actor, self.log_std, x, self.generator)
+        """Actions mean + std · noise (unclipped), their log-probabilities and V(obs)."""
+        mean = batch(self.actor)
+        action = mean + torch.exp(self.log_std) * torch.as_tensor(noise, device=self.device)
         log_prob = gaussian_log_prob(mean, self.log_std, action)
-        value = self.critic(x).squeeze(-1)
+        value = batch(self.critic).squeeze(-1)
         return action.cpu().numpy(), log_prob.cpu().numpy(), value.cpu().numpy()
 
     @torch.no_grad()
     def value(self, obs: npt.ArrayLike) -> npt.NDArray[np.float32]:
         """V(obs) for a batch."""
-        return self.critic(self._obs(obs)).squeeze(-1).cpu().numpy()
+        return self.batch(obs)(self.critic).squeeze(-1).cpu().numpy()
 
     @torch.no_grad()
     def act(self, obs: npt.ArrayLike, deterministic: bool = False) -> npt.NDArray[np.float32]:
-        """Actions for a batch as the env gets them: the mean or a sample, clipped to [-1, 1]."""
-        x = self._obs(obs)
-        action = self.actor(x).cpu().numpy() if deterministic else self.explore(x)[0]
-        return np.clip(action, -1.0, 1.0)
+        """The policy's mean for a batch, or a sample (global RNG), clipped to [-1, 1]."""
+        mean = self.batch(obs)(self.actor)
+        if not deterministic:
+            mean = mean + torch.exp(self.log_std) * torch.randn_like(mean)
+        return np.clip(mean.cpu().numpy(), -1.0, 1.0)
 
-    def update(self, buffer: PPOBuffer) -> dict[str, float]:
-        """Full-batch policy steps (KL early stop), then full-batch value steps."""
-        cfg = self.cfg
-        b = PPOBuffer(
-            *(getattr(buffer, f.name).to(self.device) for f in dataclasses.fields(buffer))
-        )
-        num_tasks = int(b.task.max()) + 1
+    def update(self, buffer: PPOBuffer, ranks: Ranks | None = None) -> dict[str, float]:
+        """Full-batch policy steps (KL early stop), then full-batch value steps, over `ranks`."""
+        cfg, ranks = self.cfg, ranks or Ranks()
+        b = buffer.to(self.device)
+        f64 = torch.float64
+        counts = ranks.sum(torch.tensor([b.num_tasks, len(b.task)], dtype=f64, device=self.device))
+        total_tasks = int(counts[0])
         # Normalised over all rows of all tasks together, like the MPI original's statistics.
-        adv = (b.advantages - b.advantages.mean()) / (b.advantages.std(unbiased=False) + 1e-8)
+        adv64 = b.advantages.to(f64)
+        moments = ranks.sum(torch.stack([adv64.sum(), (adv64**2).sum()]))
+        mean = moments[0] / counts[1]
+        std = torch.sqrt(torch.clamp(moments[1] / counts[1] - mean**2, min=0.0))
+        adv = ((adv64 - mean) / (std + 1e-8)).to(b.advantages.dtype)
+        batch = GroupedBatch(b.observations)  # one routing for every call below
 
-        def pi_loss() -> tuple[torch.Tensor, dict[str, float]]:
-            log_probs = gaussian_log_prob(self.actor(b.observations), self.log_std, b.actions)
-            return ppo_clip_loss(log_probs, b.log_probs, adv, b.task, num_tasks, cfg.clip_ratio)
-
-        def v_loss() -> torch.Tensor:
-            values = self.critic(b.observations).squeeze(-1)
-            return value_loss(values, b.returns, b.task, num_tasks)
-
-        loss_pi0, info0 = pi_loss()
-        loss_pi, info = loss_pi0, info0
+        pi_stats: list[torch.Tensor] = []
         pi_iters = 0
-        for _ in range(cfg.train_pi_iters):
-            if info["approx_kl"] > 1.5 * cfg.target_kl:
+        for i in range(cfg.train_pi_iters + 1):
+            log_probs = gaussian_log_prob(batch(self.actor), self.log_std, b.actions)
+            loss, kl, clip_frac = ppo_clip_losses(
+                log_probs, b.log_probs, adv, b.task, b.num_tasks, cfg.clip_ratio
+            )
+            stats = ranks.sum(torch.stack([loss.sum(), kl.sum(), clip_frac.sum()]).detach())
+            pi_stats.append(stats / total_tasks)
+            if i == cfg.train_pi_iters or float(pi_stats[-1][1]) > 1.5 * cfg.target_kl:
                 break  # the policy moved far enough from the one that collected the data
             self.pi_optimizer.zero_grad()
-            loss_pi.backward()
+            (loss.sum() / total_tasks).backward()
+            ranks.sum_gradients(self.actor)
             self.pi_optimizer.step()
             pi_iters += 1
-            loss_pi, info = pi_loss()
-        loss_v0 = v_loss()
-        loss_v = loss_v0
-        for _ in range(cfg.train_v_iters):
+
+        v_losses: list[float] = []
+        for i in range(cfg.train_v_iters + 1):
+            values = batch(self.critic).squeeze(-1)
+            loss_v = value_losses(values, b.returns, b.task, b.num_tasks).sum() / total_tasks
+            if i in (0, cfg.train_v_iters):
+                v_losses.append(float(ranks.sum(loss_v.detach())))
+            if i == cfg.train_v_iters:
+                break
             self.v_optimizer.zero_grad()
             loss_v.backward()
+            ranks.sum_gradients(self.critic)
             self.v_optimizer.step()
-            loss_v = v_loss()
+        first, last = pi_stats[0].tolist(), pi_stats[-1].tolist()
         return {
-            "loss_pi": loss_pi0.item(),
-            "loss_v": loss_v0.item(),
-            "delta_loss_pi": loss_pi.item() - loss_pi0.item(),
-            "delta_loss_v": loss_v.item() - loss_v0.item(),
-            "approx_kl": info["approx_kl"],
-            "clip_frac": info["clip_frac"],
+            "loss_pi": first[0],
+            "loss_v": v_losses[0],
+            "delta_loss_pi": last[0] - first[0],
+            "delta_loss_v": v_losses[-1] - v_losses[0],
+            "approx_kl": last[1],
+            "clip_frac": last[2],
             "pi_iters": float(pi_iters),
         }
 
     def state_dict(self) -> dict[str, Any]:
-        """Networks, optimisers, the fixed log-std and the sampling RNG (as a list of ints)."""
+        """Networks, optimisers and the fixed log-std."""
         return {
             "actor": self.actor.state_dict(),
             "critic": self.critic.state_dict(),
             "pi_optimizer": self.pi_optimizer.state_dict(),
             "v_optimizer": self.v_optimizer.state_dict(),
             "log_std": self.log_std.cpu().tolist(),
-            "rng": self.generator.get_state().tolist(),
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -274,35 +295,9 @@ class MultiTaskPPO:
         self.pi_optimizer.load_state_dict(state["pi_optimizer"])
         self.v_optimizer.load_state_dict(state["v_optimizer"])
         self.log_std = torch.tensor(state["log_std"], dtype=torch.float32, device=self.device)
-        self.generator.set_state(torch.tensor(state["rng"], dtype=torch.uint8))
 
 
-# --- driver ----------------------------------------------------------------------------------
-
-
-def _step_info(info: dict[str, Any], done: bool) -> dict[str, Any]:
-    """The info of the step itself: after an auto-reset it is under `final_info`."""
-    return info.get("final_info", info) if done else info
-
-
-def _task_major(array: np.ndarray) -> torch.Tensor:
-    """(T, n, ...) → (n·T, ...) float32 rows, each task's rows contiguous."""
-    flat = array.swapaxes(0, 1).reshape(array.shape[0] * array.shape[1], *array.shape[2:])
-    return torch.from_numpy(np.ascontiguousarray(flat, dtype=np.float32))
-
-
-def _episode_stats(episodes: list[tuple[float, int, bool]]) -> dict[str, float]:
-    """Count, mean return, mean length and success rate of (return, length, success) episodes."""
-    if not episodes:
-        nan = float("nan")
-        return {"episodes": 0, "mean_return": nan, "mean_length": nan, "success_rate": nan}
-    returns, lengths, successes = zip(*episodes, strict=True)
-    return {
-        "episodes": len(episodes),
-        "mean_return": float(np.mean(returns)),
-        "mean_length": float(np.mean(lengths)),
-        "success_rate": float(np.mean(successes)),
-    }
+# --- the training loop -----------------------------------------------------------------------
 
 
 def steps_per_task(cfg: PPOConfig | DictConfig, num_tasks: int, minimum: int = HORIZON) -> int:
@@ -311,122 +306,117 @@ def steps_per_task(cfg: PPOConfig | DictConfig, num_tasks: int, minimum: int = H
     return max(min(cfg.steps_per_epoch, cfg.steps) // num_tasks, minimum)
 
 
-def train_ppo(
+def exploration_noise(
+    seed: int, task_ids: Sequence[int], epoch: int, steps: int, action_dim: int
+) -> npt.NDArray[np.float32]:
+    """(steps, envs, action_dim) standard normal noise of one epoch.
+
+    Drawn per task from (seed, task id, epoch) alone, so a task's actions do not depend on the
+    tasks beside it, on the rank that runs it, or on where a run was resumed. The envs of one
+    task (equal ids) take consecutive columns of its draw.
+    """
+    ids, first, copies = np.unique(np.asarray(task_ids), return_index=True, return_counts=True)
+    noise = np.empty((steps, len(task_ids), action_dim), np.float32)
+    for task_id, start, k in zip(ids, first, copies, strict=True):
+        rng = np.random.default_rng([seed, int(task_id), epoch])
+        noise[:, start : start + k] = rng.standard_normal((steps, k, action_dim))
+    return noise
+
+
+@dataclass(frozen=True)
+class Epoch:
+    """A finished epoch: its index, the seconds of its two phases and the update's stats."""
+
+    index: int
+    rollout_s: float
+    update_s: float
+    losses: dict[str, float]
+
+
+def train_epochs(
     pool: VectorEnv,
     agent: MultiTaskPPO,
-    cfg: PPOConfig | DictConfig,
+    steps: int,
     *,
-    epochs: int | None = None,
-    total_steps: int | None = None,
-    seed: int = 0,
-    min_steps_per_task: int = HORIZON,
-    on_transition: TransitionFn | None = None,
-    on_epoch: EpochFn | None = None,
-    progress: bool = True,
-) -> list[dict[str, Any]]:
-    """Run PPO on `pool` (one env per task) and return each epoch's stats.
+    task_ids: Sequence[int],
+    seed: int,
+    first_epoch: int = 0,
+    recorders: Sequence[Recorder] | None = None,
+    ranks: Ranks | None = None,
+) -> Iterator[Epoch]:
+    """Train PPO on `pool`, `steps` steps per env each epoch; yields every finished epoch.
 
-    Each epoch every task collects `steps_per_task(cfg, n_tasks, min_steps_per_task)` steps.
-    `epochs` wins over `total_steps`, which defaults to `cfg.steps` (all tasks together).
-    Episodes run on across epoch cuts (bootstrapped there), so recorded episodes stay whole.
-    `on_transition(task_index, obs, executed_action, reward, terminated, truncated, info)` sees
-    every transition; `on_epoch(epoch, stats)` gets per-task stats of the finished episodes and
-    stops training by returning True.
+    `task_ids[e]` is the run-wide index of env e's task (the envs of a task are consecutive);
+    it seeds the env (with `first_epoch`) and the task's exploration noise. `recorders[e]` sees
+    env e's transitions as executed (clipped). Episodes run on across epoch cuts (bootstrapped
+    there), so recorded episodes stay whole. The caller stops by leaving the loop.
     """
-    n = pool.num_envs
-    per_task = steps_per_task(cfg, n, min_steps_per_task)
-    if epochs is None:
-        epochs = max(1, (cfg.steps if total_steps is None else total_steps) // (per_task * n))
-    obs, _ = pool.reset(seed=seed)
-    ep_return, ep_length = np.zeros(n), np.zeros(n, dtype=np.int64)
-    ep_success = np.zeros(n, dtype=bool)
-    history: list[dict[str, Any]] = []
-    steps = 0
-    for epoch in range(epochs):
+    cfg, n = agent.cfg, pool.num_envs
+    ids = list(task_ids)
+    if len(ids) != n or any(a > b for a, b in itertools.pairwise(ids)):
+        raise ValueError(f"task_ids must give each of the {n} envs its task, ascending")
+    local, copies = np.unique(ids, return_inverse=True)[1], Counter(ids)
+    task = torch.as_tensor(local).repeat_interleave(steps)
+    # env e: the run-wide index of its place among all envs (each task has `copies` envs)
+    base = seed + 10_007 * first_epoch
+    env_seeds = [base + i * copies[i] + j for i in copies for j in range(copies[i])]
+    obs, _ = pool.reset(seed=env_seeds)
+    action_shape = pool.single_action_space.shape
+    for epoch in itertools.count(first_epoch):
         start = time.perf_counter()
-        obs_buf = np.zeros((per_task, n, *obs.shape[1:]), dtype=np.float32)
-        act_buf = np.zeros((per_task, n, *pool.single_action_space.shape), dtype=np.float32)
-        logp_buf, val_buf, rew_buf = (np.zeros((per_task, n)) for _ in range(3))
-        bufs: tuple[np.ndarray, ...] = (obs_buf, act_buf, logp_buf, val_buf, rew_buf)
-        next_val, boundary = np.zeros((per_task, n)), np.zeros((per_task, n), dtype=bool)
+        noise = exploration_noise(seed, ids, epoch, steps, action_shape[0])
+        obs_buf = np.zeros((steps, n, *obs.shape[1:]), np.float32)
+        act_buf = np.zeros((steps, n, *action_shape), np.float32)
+        logp_buf, val_buf, rew_buf = (np.zeros((steps, n)) for _ in range(3))
+        next_val, boundary = np.zeros((steps, n)), np.zeros((steps, n), dtype=bool)
         truncated_rows: list[tuple[int, int, np.ndarray]] = []
-        finished: list[list[tuple[float, int, bool]]] = [[] for _ in range(n)]
+        # rollout
+        batch = agent.batch(obs)
         with single_torch_thread():  # the env workers need the cores while they step
-            for t in range(per_task):
-                action, log_prob, value = agent.explore(obs)
+            for t in range(steps):
+                action, log_prob, value = agent.explore(batch, noise[t])
                 executed = np.clip(action, -1.0, 1.0)
                 next_obs, rewards, terminated, truncated, infos = pool.step(executed)
-                for buf, row in zip(bufs, (obs, action, log_prob, value, rewards), strict=True):
-                    buf[t] = row
-                for i in range(n):
-                    done = bool(terminated[i] or truncated[i])
-                    if on_transition is not None:
-                        on_transition(
-                            i,
-                            obs[i],
-                            executed[i],
-                            float(rewards[i]),
-                            bool(terminated[i]),
-                            bool(truncated[i]),
-                            infos[i],
-                        )
-                    ep_return[i] += rewards[i]
-                    ep_length[i] += 1
-                    ep_success[i] |= bool(_step_info(infos[i], done).get("success", False))
-                    if done:
-                        boundary[t, i] = True
-                        if not terminated[i]:  # a time limit: the episode would have gone on
-                            truncated_rows.append((t, i, infos[i]["final_observation"]))
-                        finished[i].append(
-                            (float(ep_return[i]), int(ep_length[i]), bool(ep_success[i]))
-                        )
-                        ep_return[i], ep_length[i], ep_success[i] = 0.0, 0, False
+                obs_buf[t], act_buf[t], logp_buf[t], val_buf[t] = obs, action, log_prob, value
+                rew_buf[t] = rewards
+                boundary[t] = terminated | truncated
+                for e in np.flatnonzero(truncated & ~terminated):  # would have gone on
+                    truncated_rows.append((t, int(e), infos[e]["final_observation"]))
+                for e, recorder in enumerate(recorders or ()):
+                    recorder.record(obs[e], executed[e], float(rewards[e]), bool(terminated[e]),
+                                    bool(truncated[e]), step_info(infos[e]))  # fmt: skip
                 obs = next_obs
-        steps += per_task * n
-        # V(s_{t+1}) inside episodes; overridden at truncations and the cut, 0 at terminations.
+                batch = batch.regrouped(torch.as_tensor(obs, device=agent.device))
+        rollout_s = time.perf_counter() - start
+        # GAE: V(s_{t+1}) inside episodes, V(final obs) at truncations, V(next obs) at the cut
         next_val[:-1] = val_buf[1:]
         next_val[boundary] = 0.0
         if truncated_rows:
             final_values = agent.value(np.stack([row[2] for row in truncated_rows]))
-            for (t, i, _), v in zip(truncated_rows, final_values, strict=True):
-                next_val[t, i] = v
+            for (t, e, _), v in zip(truncated_rows, final_values, strict=True):
+                next_val[t, e] = v
         cut = ~boundary[-1]
         next_val[-1, cut] = agent.value(obs)[cut]
         boundary[-1] = True
-        adv, ret = np.zeros((per_task, n)), np.zeros((per_task, n))
-        for i in range(n):
-            columns = (rew_buf[:, i], val_buf[:, i], next_val[:, i], boundary[:, i])
-            adv[:, i], ret[:, i] = gae(*columns, cfg.gamma, cfg.gae_lambda)
+        adv, ret = np.zeros((steps, n)), np.zeros((steps, n))
+        for e in range(n):
+            columns = (rew_buf[:, e], val_buf[:, e], next_val[:, e], boundary[:, e])
+            adv[:, e], ret[:, e] = gae(*columns, cfg.gamma, cfg.gae_lambda)
         buffer = PPOBuffer(
-            observations=_task_major(obs_buf),
-            actions=_task_major(act_buf),
-            log_probs=_task_major(logp_buf),
-            advantages=_task_major(adv),
-            returns=_task_major(ret),
-            task=torch.arange(n).repeat_interleave(per_task),
+            observations=_env_major(obs_buf),
+            actions=_env_major(act_buf),
+            log_probs=_env_major(logp_buf),
+            advantages=_env_major(adv),
+            returns=_env_major(ret),
+            task=task,
+            num_tasks=len(copies),
         )
-        losses = agent.update(buffer)
-        tasks = [_episode_stats(eps) for eps in finished]
-        stats = {
-            "epoch": epoch,
-            "steps": steps,
-            "seconds": time.perf_counter() - start,
-            "tasks": tasks,
-            **losses,
-        }
-        history.append(stats)
-        stop = on_epoch is not None and on_epoch(epoch, stats)
-        if progress:
-            done_eps = [t for t in tasks if t["episodes"]]
-            mean_ret = np.mean([t["mean_return"] for t in done_eps]) if done_eps else float("nan")
-            success = np.mean([t["success_rate"] for t in done_eps]) if done_eps else float("nan")
-            print(
-                f"epoch {epoch + 1}/{epochs} steps {steps} return {mean_ret:.2f} "
-                f"success {success:.2f} kl {losses['approx_kl']:.4f} "
-                f"pi_iters {losses['pi_iters']:.0f} ({stats['seconds']:.1f} s)",
-                file=sys.stderr,
-                flush=True,
-            )
-        if stop:
-            break
-    return history
+        # update
+        losses = agent.update(buffer, ranks)
+        yield Epoch(epoch, rollout_s, time.perf_counter() - start - rollout_s, losses)
+
+
+def _env_major(array: np.ndarray) -> torch.Tensor:
+    """(T, n, ...) → (n·T, ...) float32 rows, each env's rows contiguous (so each task's)."""
+    flat = array.swapaxes(0, 1).reshape(array.shape[0] * array.shape[1], *array.shape[2:])
+    return torch.from_numpy(np.ascontiguousarray(flat, dtype=np.float32))

@@ -3,27 +3,35 @@
 One run trains one agent on a task set, in `<paths.runs>/behaviour/ppo/<task-set label>/seed_<n>/`:
 
     config.yaml    behaviour, env, seed and task settings (a resume must match; steps may grow)
-    checkpoint.pt  agent, RNG and per-task progress after the last finished epoch
-    progress.json  per task: success, the epoch at which it first reached each target, its best
+    checkpoint.pt  agent and per-task progress after the last finished epoch
+    progress.json  per task: success, the epoch at which it first reached each target, its best;
+                   the world size of the last launch
     snapshots/epoch_<k>.pt   the actor that collected epoch k, kept while a task points to it
     replay/        per task, every transition until it first reached the medium target, in the
                    store's format (`replay/medium-replay-subsampled/<Task>/data.hdf5`)
     metrics.csv    one row per epoch
+    task_metrics.csv  one row per epoch and task: its episodes, mean return and success
 
 A task's success is its rate over the last `success_window` finished training episodes, i.e. of
 the stochastic policy that collection runs too; a target counts as reached once that window is
 full and its rate is at least the target. The snapshot of a target is the newest policy of that
 window. A resume restarts the episodes in progress at the checkpoint, so replay rows recorded
 after it are dropped and never stored twice.
+
+Over several ranks (`distributed.py`) each rank steps its share of the tasks and writes their
+replays; rank 0 writes everything else. The exploration noise and env seeds of a task depend on
+the task alone, so a run may resume with another world size.
 """
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import csv
 import json
 import math
 import pickle
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Final
@@ -33,13 +41,16 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from torch import nn
 
+from compo_offline.behaviour.distributed import Ranks, ranks_of_launch
 from compo_offline.behaviour.ppo import (
+    Epoch,
     MultiTaskPPO,
     build_actor,
     fixed_log_std,
     steps_per_task,
-    train_ppo,
+    train_epochs,
 )
+from compo_offline.behaviour.recording import Episode, Recorder, check_free_disk
 from compo_offline.config import differences
 from compo_offline.data import DatasetWriter
 from compo_offline.data.layout import task_dir
@@ -54,13 +65,15 @@ PROGRESS: Final = "progress.json"
 SNAPSHOTS: Final = "snapshots"
 REPLAY: Final = "replay"
 METRICS: Final = "metrics.csv"
+TASK_METRICS: Final = "task_metrics.csv"
 REPLAY_DATASET: Final = "medium-replay"
 REPLAY_TARGET: Final = "medium"  # the replay of a task ends when it first reaches this target
 ACTIONS: Final = "sampled from the Gaussian policy (fixed std), clipped to [-1, 1] as executed"
 METRIC_KEYS: Final = (
     "epoch", "steps", "seconds", "mean_return", "success", "approx_kl", "pi_iters", "loss_pi",
-    "loss_v", "reached",
+    "loss_v", "reached", "rollout_s", "update_s",
 )  # fmt: skip
+TASK_METRIC_KEYS: Final = ("epoch", "steps", "task", "episodes", "mean_return", "success")
 
 
 class BehaviourRunError(UserError):
@@ -156,13 +169,17 @@ class PPORun:
         self.dir = ppo_run_dir(cfg, tasks)
         self.seed = 0 if cfg.seed is None else int(cfg.seed)
         self.horizon = int(cfg.env.horizon)
-        self.per_task = steps_per_task(self.behaviour, len(tasks), self.horizon)
+        self.envs_per_task = int(self.behaviour.envs_per_task)
+        per_task = steps_per_task(self.behaviour, len(tasks), self.horizon)
+        self.steps_per_env = -(-per_task // self.envs_per_task)
+        self.per_task = self.steps_per_env * self.envs_per_task  # each task's rows per epoch
         self.epochs = max(1, self.behaviour.steps // (self.per_task * len(tasks)))
         self.targets = dict(sorted(self.behaviour.success_targets.items(), key=lambda kv: kv[1]))
         self.record = bool(self.behaviour.record_replay) and REPLAY_TARGET in self.targets
         self.state = {t.name: _TaskState() for t in tasks}
         self.epochs_done, self.steps, self.finished = 0, 0, False
-        self._saved_config()
+        self.world_size = 1
+        self._epoch_returns: dict[str, tuple[int, float]] = {}  # episodes, mean return
 
     def _settings(self) -> dict[str, Any]:
         behaviour = OmegaConf.to_container(self.behaviour, resolve=True)
@@ -177,7 +194,7 @@ class PPORun:
             "tasks": [t.name for t in self.tasks],
         }
 
-    def _saved_config(self) -> None:
+    def _check_config(self) -> None:
         saved, settings = self.dir / CONFIG, self._settings()
         if saved.exists():
             old = OmegaConf.to_container(OmegaConf.load(saved))
@@ -188,7 +205,6 @@ class PPORun:
                     f"({', '.join(changed)}); use the same ones, another paths.runs or seed, "
                     "or delete it"
                 )
-        self.dir.mkdir(parents=True, exist_ok=True)
         atomic_write_text(saved, OmegaConf.to_yaml(OmegaConf.create(settings)))
 
     # --- checkpoint and progress files -----------------------------------------------------
@@ -202,7 +218,6 @@ class PPORun:
         self.epochs_done, self.steps = int(state["epochs_done"]), int(state["steps"])
         self.finished = bool(state["finished"])
         self.state = {k: _TaskState(**v) for k, v in json.loads(state["tasks"]).items()}
-        self._repair_replays()
 
     def _save(self, agent: MultiTaskPPO) -> None:
         state = {
@@ -220,6 +235,7 @@ class PPORun:
             "epochs": self.epochs,
             "steps": self.steps,
             "finished": self.finished,
+            "world_size": self.world_size,
             "success_targets": self.targets,
             "success_window": int(self.behaviour.success_window),
             "tasks": {
@@ -262,9 +278,9 @@ class PPORun:
             self.dir / REPLAY, REPLAY_DATASET, task, policy=policy, config=self._settings()
         )
 
-    def _repair_replays(self) -> None:
+    def _repair_replays(self, tasks: list[Task]) -> None:
         """Back to the checkpoint: drop rows recorded after it, finish replays it had closed."""
-        for task in self.tasks:
+        for task in tasks:
             replay = self.state[task.name].replay
             if replay_file(self.dir, task).exists() or not (replay["rows"] or replay["closed"]):
                 continue
@@ -273,24 +289,19 @@ class PPORun:
                 if replay["closed"] and replay["episodes"]:
                     writer.finish()
 
-    def _write_replays(self, episodes: dict[int, list[dict[str, np.ndarray]]]) -> None:
-        for i, batch in episodes.items():
-            if not batch:
-                continue
-            task = self.tasks[i]
-            replay = self.state[task.name].replay
-            with self._writer(task) as writer:
-                for arrays in batch:
-                    writer.add_episode(**arrays)
-                replay["rows"], replay["episodes"] = writer.rows, writer.episodes
-            batch.clear()
+    def _write_replay(self, task: Task, episodes: list[Episode]) -> None:
+        replay = self.state[task.name].replay
+        if not episodes or replay["closed"]:
+            return
+        with self._writer(task) as writer:
+            for arrays in episodes:
+                writer.add_episode(**arrays)
+            replay["rows"], replay["episodes"] = writer.rows, writer.episodes
 
-    def _finish_replays(self, names: list[str]) -> None:
-        for task in self.tasks:
-            replay = self.state[task.name].replay
-            if task.name in names and replay["episodes"]:
-                with self._writer(task) as writer:
-                    writer.finish()
+    def _finish_replay(self, task: Task) -> None:
+        if self.state[task.name].replay["episodes"]:
+            with self._writer(task) as writer:
+                writer.finish()
 
     # --- training --------------------------------------------------------------------------
 
@@ -298,37 +309,60 @@ class PPORun:
         """Every task reached every target."""
         return all(len(s.targets) == len(self.targets) for s in self.state.values())
 
-    def train(self, *, progress: bool = True) -> Path:
-        """Train until `behaviour.steps` or every target (resuming a checkpoint); the run dir."""
-        with FolderLock(self.dir, "PPO run directory"):  # one process trains a run at a time
-            return self._train(progress)
+    def _complete(self) -> bool:
+        stop_early = bool(self.behaviour.stop_when_reached) and self.all_reached()
+        return self.epochs_done >= self.epochs or stop_early
 
-    def _train(self, progress: bool) -> Path:
+    def train(self, *, progress: bool = True) -> Path:
+        """Train until `behaviour.steps` or every target (resuming a checkpoint); the run dir.
+
+        Under torchrun or srun every rank calls this with the same config.
+        """
+        from compo_offline.train import resolve_device
+
+        device = resolve_device(self.cfg.device)
+        with ranks_of_launch(device) as ranks, contextlib.ExitStack() as lock:
+            error: UserError | None = None
+            if ranks.is_main:  # one launch trains a run at a time
+                try:
+                    lock.enter_context(FolderLock(self.dir, "PPO run directory"))
+                    self._check_config()
+                except UserError as err:
+                    error = err
+            message = ranks.from_main(None if error is None else str(error))
+            if error is not None:
+                raise error
+            if message is not None:  # the other ranks stop with rank 0's reason
+                raise BehaviourRunError(message)
+            self._train(ranks, progress and ranks.is_main)
+        return self.dir
+
+    def _train(self, ranks: Ranks, progress: bool) -> None:
         from tqdm import tqdm
 
         from compo_offline.envs import VectorEnv
-        from compo_offline.train import resolve_device
 
         use_threads(self.behaviour.threads)  # the env workers wait while the update runs
-        device = resolve_device(self.cfg.device)
         agent = MultiTaskPPO(
-            self.behaviour, self.behaviour.network, OBS_DIM, ACTION_DIM, device, self.seed
+            self.behaviour, self.behaviour.network, OBS_DIM, ACTION_DIM, ranks.device, self.seed
         )
         self._load(agent)
-        stop_early = bool(self.behaviour.stop_when_reached) and self.all_reached()
-        if self.finished and (self.epochs_done >= self.epochs or stop_early):
-            return self.dir
+        ranks.check_same({"actor": agent.actor, "critic": agent.critic}, "at the start")
+        self.world_size = ranks.world_size
+        if self.finished and self._complete():
+            return
+        index = {t.name: i for i, t in enumerate(self.tasks)}
+        mine = ranks.share(self.tasks)
+        self._repair_replays(mine)
         n = len(self.tasks)
-        if self.record:
-            from compo_offline.collect import check_free_disk
-
-            check_free_disk(self.dir, (self.epochs - self.epochs_done) * self.per_task * n)
-        self._trim_metrics()
-        window = int(self.behaviour.success_window)
+        if ranks.is_main:
+            if self.record:
+                check_free_disk(self.dir, (self.epochs - self.epochs_done) * self.per_task * n)
+            self._trim_metrics()
+        k = self.envs_per_task
+        pending: list[list[Episode]] = [[] for _ in mine]  # finished episodes of this epoch
+        recorders = [Recorder(pending[i].append) for i in range(len(mine)) for _ in range(k)]
         collecting = copy.deepcopy(agent.actor.state_dict())  # the actor of the coming epoch
-        rows: list[list[tuple[Any, ...]]] = [[] for _ in range(n)]
-        episode_success = np.zeros(n, dtype=bool)
-        finished_eps: dict[int, list[dict[str, np.ndarray]]] = {i: [] for i in range(n)}
         bar = tqdm(
             total=self.epochs * self.per_task * n,
             initial=self.steps,
@@ -337,138 +371,166 @@ class PPORun:
             disable=not progress,
             dynamic_ncols=True,
         )
-
-        def on_transition(
-            i: int, obs: np.ndarray, action: np.ndarray, reward: float, terminated: bool,
-            truncated: bool, info: dict[str, Any],
-        ) -> None:  # fmt: skip
-            done = terminated or truncated
-            success = bool((info.get("final_info", info) if done else info).get("success", False))
-            episode_success[i] |= success
-            state = self.state[self.tasks[i].name]
-            if self.record and not state.replay["closed"]:
-                timeout = truncated and not terminated
-                rows[i].append((obs.copy(), action, reward, terminated, timeout, success))
-                if done:
-                    finished_eps[i].append(_episode_arrays(rows[i]))
-            if i == n - 1:
-                bar.update(n)
-            if done:
-                state.episodes += 1
-                state.outcomes = [*state.outcomes, bool(episode_success[i])][-window:]
-                episode_success[i], rows[i] = False, []
-
-        def on_epoch(local_epoch: int, stats: dict[str, Any]) -> bool:
-            nonlocal collecting
-            epoch = self.epochs_done
-            self._write_replays(finished_eps)
-            closing, snapshot_used = [], False
-            for i, task in enumerate(self.tasks):
-                state = self.state[task.name]
-                if not state.outcomes:
-                    continue
-                rate = state.success()
-                point = {"epoch": epoch, "success": rate}
-                for name, target in self.targets.items():
-                    full = len(state.outcomes) >= window
-                    if name not in state.targets and full and rate >= target:
-                        state.targets[name] = point
-                        snapshot_used = True
-                if state.best is None or rate >= state.best["success"]:
-                    state.best, snapshot_used = point, True
-                if REPLAY_TARGET in state.targets and not state.replay["closed"]:
-                    state.replay["closed"] = True
-                    closing.append(task.name)
-                    rows[i] = []  # the episode in progress runs past the target
-            if snapshot_used:
-                self._save_snapshot(epoch, collecting)
-            self.epochs_done, self.steps = epoch + 1, self.steps + self.per_task * n
-            done = self.epochs_done >= self.epochs or (
-                bool(self.behaviour.stop_when_reached) and self.all_reached()
-            )
-            if done:
-                closing += self._close_all_replays()
-                self.finished = True
-            self._save(agent)
-            self._finish_replays(closing)
-            self._drop_unused_snapshots()
-            self._append_metrics(epoch, stats)
-            collecting = copy.deepcopy(agent.actor.state_dict())
-            reached = sum(len(s.targets) == len(self.targets) for s in self.state.values())
-            bar.set_postfix(epoch=self.epochs_done, success=f"{_mean_success(stats):.2f}",
-                            reached=f"{reached}/{n}")  # fmt: skip
-            return done
-
         with VectorEnv(
-            self.tasks,
-            num_workers=max(1, min(int(self.cfg.workers), n)),
+            [task for task in mine for _ in range(k)],
+            num_workers=max(1, min(int(self.cfg.workers), len(mine) * k)),
             env_kwargs={"horizon": self.horizon, "reward_shaping": self.cfg.env.reward_shaping},
         ) as pool:
-            train_ppo(
+            epochs = train_epochs(
                 pool,
                 agent,
-                self.behaviour,
-                epochs=self.epochs - self.epochs_done,
-                seed=self.seed + 10_007 * self.epochs_done,
-                min_steps_per_task=self.horizon,
-                on_transition=on_transition,
-                on_epoch=on_epoch,
-                progress=False,
+                self.steps_per_env,
+                task_ids=[index[task.name] for task in mine for _ in range(k)],
+                seed=self.seed,
+                first_epoch=self.epochs_done,
+                recorders=recorders,
+                ranks=ranks,
             )
+            for epoch in epochs:
+                done = self._end_epoch(ranks, agent, epoch, mine, pending, collecting)
+                collecting = copy.deepcopy(agent.actor.state_dict())
+                bar.update(self.per_task * n)
+                line = self._summary()
+                bar.set_postfix_str(line, refresh=False)
+                if progress:
+                    bar.write(f"epoch {epoch.index + 1}/{self.epochs} {line}", file=sys.stderr)
+                if done:
+                    break
         bar.close()
-        return self.dir
 
-    def _close_all_replays(self) -> list[str]:
-        names = [name for name, s in self.state.items() if not s.replay["closed"]]
-        for name in names:
-            self.state[name].replay["closed"] = True
-        return names
+    def _end_epoch(
+        self,
+        ranks: Ranks,
+        agent: MultiTaskPPO,
+        result: Epoch,
+        mine: list[Task],
+        pending: list[list[Episode]],
+        collecting: dict[str, Any],
+    ) -> bool:
+        """Replays, success windows, targets, snapshot and checkpoint of a finished epoch."""
+        epoch, window = result.index, int(self.behaviour.success_window)
+        reports = {}
+        for task, episodes in zip(mine, pending, strict=True):
+            if self.record:
+                self._write_replay(task, episodes)
+            outcomes = [(float(e["rewards"].sum()), bool(e["successes"].any())) for e in episodes]
+            reports[task.name] = {"outcomes": outcomes, "replay": self.state[task.name].replay}
+            episodes.clear()
+        merged = {name: r for part in ranks.gather(reports) for name, r in part.items()}
+        closing, snapshot_used = [], False
+        for task in self.tasks:
+            state, report = self.state[task.name], merged[task.name]
+            state.replay = report["replay"]
+            outcomes = report["outcomes"]
+            state.episodes += len(outcomes)
+            state.outcomes = [*state.outcomes, *(ok for _, ok in outcomes)][-window:]
+            mean = float(np.mean([r for r, _ in outcomes])) if outcomes else math.nan
+            self._epoch_returns[task.name] = (len(outcomes), mean)
+            if not state.outcomes:
+                continue
+            rate = state.success()
+            point = {"epoch": epoch, "success": rate}
+            for name, target in self.targets.items():
+                full = len(state.outcomes) >= window
+                if name not in state.targets and full and rate >= target:
+                    state.targets[name] = point
+                    snapshot_used = True
+            if state.best is None or rate >= state.best["success"]:
+                state.best, snapshot_used = point, True
+            if REPLAY_TARGET in state.targets and not state.replay["closed"]:
+                state.replay["closed"] = True
+                closing.append(task.name)
+        self.epochs_done, self.steps = epoch + 1, self.steps + self.per_task * len(self.tasks)
+        done = self._complete()
+        if done:
+            for name, s in self.state.items():
+                if not s.replay["closed"]:
+                    s.replay["closed"] = True
+                    closing.append(name)
+            self.finished = True
+        if ranks.is_main:
+            if snapshot_used:
+                self._save_snapshot(epoch, collecting)
+            self._save(agent)
+            self._drop_unused_snapshots()
+            self._append_metrics(result)
+        ranks.barrier()  # a replay is finished only once the checkpoint has it closed
+        for task in mine:
+            if task.name in closing:
+                self._finish_replay(task)
+        return done
+
+    def _summary(self) -> str:
+        """Per task: windowed success and this epoch's mean return; targets reached."""
+        names = _short_names(self.tasks)
+        parts = []
+        for task in self.tasks:
+            state = self.state[task.name]
+            success = f"{state.success():.0%}" if state.outcomes else "-"
+            parts.append(f"{names[task.name]} {success} {self._epoch_returns[task.name][1]:.1f}")
+        reached = sum(len(s.targets) == len(self.targets) for s in self.state.values())
+        shown = parts if len(parts) <= 8 else [*parts[:8], f"... {len(parts) - 8} more"]
+        return f"steps {self.steps} reached {reached}/{len(self.tasks)} | " + ", ".join(shown)
 
     def _trim_metrics(self) -> None:
         """Drop metrics rows of epochs after the checkpoint (redone on resume)."""
-        path = self.dir / METRICS
-        if not path.exists():
-            return
-        with path.open() as f:
-            kept = [r for r in csv.DictReader(f) if int(r["epoch"]) < self.epochs_done]
-        lines = [",".join(METRIC_KEYS)] + [",".join(r[k] for k in METRIC_KEYS) for r in kept]
-        atomic_write_text(path, "\n".join(lines) + "\n")
+        for name, keys in ((METRICS, METRIC_KEYS), (TASK_METRICS, TASK_METRIC_KEYS)):
+            path = self.dir / name
+            if not path.exists():
+                continue
+            with path.open() as f:
+                kept = [r for r in csv.DictReader(f) if int(r["epoch"]) < self.epochs_done]
+            lines = [",".join(keys)] + [",".join(r.get(k, "") for k in keys) for r in kept]
+            atomic_write_text(path, "\n".join(lines) + "\n")
 
-    def _append_metrics(self, epoch: int, stats: dict[str, Any]) -> None:
-        path = self.dir / METRICS
-        returns = [t["mean_return"] for t in stats["tasks"] if t["episodes"]]
+    def _append_metrics(self, result: Epoch) -> None:
+        returns = [r for c, r in self._epoch_returns.values() if c]
+        successes = [s.success() for s in self.state.values() if s.outcomes]
         reached = sum(len(s.targets) == len(self.targets) for s in self.state.values())
+        losses = result.losses
         row = {
-            "epoch": epoch,
+            "epoch": result.index,
             "steps": self.steps,
-            "seconds": f"{stats['seconds']:.3f}",
+            "seconds": f"{result.rollout_s + result.update_s:.3f}",
             "mean_return": f"{np.mean(returns):.4f}" if returns else "nan",
-            "success": f"{_mean_success(stats):.4f}",
-            "approx_kl": f"{stats['approx_kl']:.6f}",
-            "pi_iters": int(stats["pi_iters"]),
-            "loss_pi": f"{stats['loss_pi']:.6g}",
-            "loss_v": f"{stats['loss_v']:.6g}",
+            "success": f"{np.mean(successes):.4f}" if successes else "nan",
+            "approx_kl": f"{losses['approx_kl']:.6f}",
+            "pi_iters": int(losses["pi_iters"]),
+            "loss_pi": f"{losses['loss_pi']:.6g}",
+            "loss_v": f"{losses['loss_v']:.6g}",
             "reached": reached,
+            "rollout_s": f"{result.rollout_s:.3f}",
+            "update_s": f"{result.update_s:.3f}",
         }
-        new = not path.exists()
-        with path.open("a") as f:
-            if new:
-                f.write(",".join(METRIC_KEYS) + "\n")
-            f.write(",".join(str(row[k]) for k in METRIC_KEYS) + "\n")
+        _append_csv(self.dir / METRICS, METRIC_KEYS, [row])
+        rows = [
+            {
+                "epoch": result.index,
+                "steps": self.steps,
+                "task": name,
+                "episodes": count,
+                "mean_return": f"{mean:.4f}",
+                "success": f"{self.state[name].success():.4f}",
+            }
+            for (name, (count, mean)) in self._epoch_returns.items()
+        ]
+        _append_csv(self.dir / TASK_METRICS, TASK_METRIC_KEYS, rows)
 
 
-def _mean_success(stats: dict[str, Any]) -> float:
-    rates = [t["success_rate"] for t in stats["tasks"] if t["episodes"]]
-    return float(np.mean(rates)) if rates else math.nan
+def _append_csv(path: Path, keys: tuple[str, ...], rows: list[dict[str, Any]]) -> None:
+    new = not path.exists()
+    with path.open("a") as f:
+        if new:
+            f.write(",".join(keys) + "\n")
+        for row in rows:
+            f.write(",".join(str(row[k]) for k in keys) + "\n")
 
 
-def _episode_arrays(rows: list[tuple[np.ndarray, ...]]) -> dict[str, np.ndarray]:
-    obs, actions, rewards, terminals, timeouts, successes = zip(*rows, strict=True)
+def _short_names(tasks: list[Task]) -> dict[str, str]:
+    """Each task's name without the elements every task of the set shares."""
+    varying = [len({t.elements[a] for t in tasks}) > 1 for a in range(4)]
+    if not any(varying):
+        return {t.name: t.objective for t in tasks}
     return {
-        "observations": np.asarray(obs, np.float32),
-        "actions": np.asarray(actions, np.float32),
-        "rewards": np.asarray(rewards, np.float32),
-        "terminals": np.asarray(terminals, bool),
-        "timeouts": np.asarray(timeouts, bool),
-        "successes": np.asarray(successes, bool),
+        t.name: "_".join(e for e, v in zip(t.elements, varying, strict=True) if v) for t in tasks
     }

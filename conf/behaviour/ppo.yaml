@@ -23,5 +23,7 @@ success_targets:      # per-task success at which a snapshot is saved for each d
 success_window: 10    # a task's success rate: over its last this many training episodes
 record_replay: true   # keep every transition of a task until it reaches the medium target
 stop_when_reached: true  # stop training once every task reached every target
+envs_per_task: 1      # envs per task, each stepping its share of the task's epoch steps (the
+                      # original: 1); more envs batch more rows into each policy call
 checkpoint: null      # collect from this PPO run directory (or snapshot file) instead of training
 threads: null         # torch threads of the update (null: one per usable CPU)

@@ -14,13 +14,15 @@ from gymnasium.spaces import Box
 from compo_offline.behaviour.ppo import (
     MultiTaskPPO,
     PPOBuffer,
+    exploration_noise,
     gae,
     gaussian_log_prob,
-    ppo_clip_loss,
-    task_mean,
-    train_ppo,
-    value_loss,
+    ppo_clip_losses,
+    task_means,
+    train_epochs,
+    value_losses,
 )
+from compo_offline.behaviour.recording import Recorder
 from compo_offline.config import MLPNetworkConfig, PPOConfig, compose
 from compo_offline.envs.vector import VectorEnv
 from compo_offline.tasks import ACTION_DIM, OBS_DIM, all_tasks, observation_layout
@@ -77,6 +79,7 @@ def toy_buffer(agent: MultiTaskPPO, n: int = 40, seed: int = 1) -> PPOBuffer:
         advantages=torch.randn(n, generator=g),
         returns=torch.randn(n, generator=g),
         task=torch.tensor([0] * (n // 4) + [1] * (n - n // 4)),
+        num_tasks=2,
     )
 
 
@@ -111,25 +114,26 @@ def test_clipped_loss_and_kl_match_the_formulas() -> None:
     old = torch.tensor([-1.1, -1.0, -1.5, -1.2])
     adv = torch.tensor([1.0, -2.0, 0.5, 3.0])
     task = torch.zeros(4, dtype=torch.long)
-    loss, info = ppo_clip_loss(logp, old, adv, task, 1, clip_ratio=0.2)
+    loss, kl, clip_frac = ppo_clip_losses(logp, old, adv, task, 1, clip_ratio=0.2)
     ratio = [float(np.exp(a - b)) for a, b in zip(logp.tolist(), old.tolist(), strict=True)]
     terms = [
         min(q * a, min(max(q, 0.8), 1.2) * a) for q, a in zip(ratio, adv.tolist(), strict=True)
     ]
     assert loss.item() == pytest.approx(-np.mean(terms), rel=1e-6)
-    assert info["approx_kl"] == pytest.approx(np.mean((old - logp).tolist()), rel=1e-6)
-    assert info["clip_frac"] == pytest.approx(np.mean([abs(q - 1) > 0.2 for q in ratio]))
+    assert kl.item() == pytest.approx(np.mean((old - logp).tolist()), rel=1e-6)
+    assert clip_frac.item() == pytest.approx(np.mean([abs(q - 1) > 0.2 for q in ratio]))
 
 
 def test_tasks_weigh_the_same_whatever_their_rows() -> None:
     task = torch.tensor([0, 1, 1, 1, 1])  # task 1 has 4x the rows of task 0
-    assert task_mean(torch.tensor([1.0, 0, 0, 0, 0]), task, 2).item() == pytest.approx(0.5)
+    means = task_means(torch.tensor([1.0, 0, 0, 0, 0]), task, 2)
+    assert means.tolist() == [1.0, 0.0]
     values, returns = torch.tensor([2.0, 0, 0, 0, 0]), torch.zeros(5)
-    assert value_loss(values, returns, task, 2).item() == pytest.approx(2.0)  # (4 + 0) / 2
+    assert value_losses(values, returns, task, 2).tolist() == [4.0, 0.0]
     logp, old = torch.zeros(5), torch.zeros(5)
     adv = torch.tensor([1.0, -1.0, -1.0, -1.0, -1.0])
-    loss, _ = ppo_clip_loss(logp, old, adv, task, 2, clip_ratio=0.2)
-    assert loss.item() == pytest.approx(0.0)  # -(1 + (-1)) / 2, not -(1 - 4) / 5
+    loss, _, _ = ppo_clip_losses(logp, old, adv, task, 2, clip_ratio=0.2)
+    assert loss.mean().item() == pytest.approx(0.0)  # -(1 + (-1)) / 2, not -(1 - 4) / 5
 
 
 def test_update_is_finite_moves_parameters_and_repeats_under_a_seed() -> None:
@@ -159,6 +163,7 @@ def test_compositional_update_on_a_mixed_task_buffer() -> None:
         torch.randn(12),
         torch.randn(12),
         torch.arange(12) % 3,
+        3,
     )
     assert all(np.isfinite(v) for v in agent.update(buf).values())
     mean = agent.act(obs.numpy(), deterministic=True)
@@ -184,67 +189,87 @@ def test_save_load_gives_the_same_actions_and_updates() -> None:
     clone.load_state_dict(copy.deepcopy(agent.state_dict()))
     obs = np.random.default_rng(0).normal(size=(5, TOY_OBS)).astype(np.float32)
     np.testing.assert_array_equal(agent.act(obs, deterministic=True), clone.act(obs, True))
-    np.testing.assert_array_equal(agent.act(obs), clone.act(obs))  # the sampling RNG travels
+    noise = np.random.default_rng(1).normal(size=(5, TOY_ACT))
+    for a, b in zip(agent.explore(agent.batch(obs), noise), clone.explore(clone.batch(obs), noise),
+                    strict=True):  # fmt: skip
+        np.testing.assert_array_equal(a, b)
     assert agent.update(toy_buffer(agent, seed=2)) == clone.update(toy_buffer(clone, seed=2))
+
+
+def test_a_tasks_noise_depends_on_the_task_and_epoch_only() -> None:
+    both = exploration_noise(0, [3, 3, 8], epoch=5, steps=4, action_dim=2)
+    assert both.shape == (4, 3, 2)
+    alone = exploration_noise(0, [8], epoch=5, steps=4, action_dim=2)
+    np.testing.assert_array_equal(both[:, 2], alone[:, 0])  # whoever steps beside it
+    np.testing.assert_array_equal(both[:, :2], exploration_noise(0, [3, 3], 5, 4, 2))
+    assert not np.array_equal(both[:, 0], both[:, 1])  # a task's envs draw their own
+    assert not np.array_equal(alone, exploration_noise(0, [8], epoch=6, steps=4, action_dim=2))
+
+
+def run_toy(
+    pool: VectorEnv, seed: int, epochs: int = 2
+) -> tuple[list[dict[str, float]], list[tuple], list[tuple[PPOBuffer, torch.nn.Module]]]:
+    """Epochs of 10 steps per env; the losses, the transitions seen (with the final observation
+    of a step that ended an episode), the buffers of each update."""
+    transitions: list[tuple] = []
+    finals: list[list[Any]] = []
+    pool_step = pool.step
+
+    def step(actions: np.ndarray) -> Any:
+        out = pool_step(actions)
+        finals.append([_as_list(info.get("final_observation")) for info in out[4]])
+        return out
+
+    buffers: list[tuple[PPOBuffer, torch.nn.Module]] = []
+    agent = toy_agent(seed)
+    update = agent.update
+
+    def spy(buffer: PPOBuffer, ranks: Any = None) -> dict[str, float]:
+        buffers.append((buffer, copy.deepcopy(agent.critic)))  # the critic that valued the rows
+        return update(buffer, ranks)
+
+    class Spy(Recorder):
+        def record(self, obs, action, reward, terminated, truncated, info):  # type: ignore[no-untyped-def]
+            final = finals[-1][self.env]
+            transitions.append(
+                (self.env, obs.tolist(), action.tolist(), reward, terminated, truncated, final)
+            )
+            super().record(obs, action, reward, terminated, truncated, info)
+
+    recorders = []
+    for e in range(pool.num_envs):
+        recorder = Spy(lambda episode: None)
+        recorder.env = e  # type: ignore[attr-defined]
+        recorders.append(recorder)
+    agent.update = spy  # type: ignore[method-assign]
+    pool.step = step  # type: ignore[method-assign]
+    history = []
+    ids = list(range(pool.num_envs))
+    for epoch in train_epochs(pool, agent, 10, task_ids=ids, seed=seed, recorders=recorders):
+        history.append(epoch.losses)
+        if epoch.index + 1 == epochs:
+            break
+    pool.step = pool_step  # type: ignore[method-assign]
+    return history, transitions, buffers
 
 
 def _as_list(array: np.ndarray | None) -> list[float] | None:
     return None if array is None else array.tolist()
 
 
-def run_toy(
-    pool: VectorEnv, seed: int
-) -> tuple[
-    list[dict[str, Any]],
-    list[tuple],
-    list[tuple[int, dict]],
-    list[tuple[PPOBuffer, torch.nn.Module]],
-]:
-    """Two epochs of 10 steps per task; what the callbacks saw and the buffers of each update."""
-    transitions: list[tuple] = []
-    epochs: list[tuple[int, dict]] = []
-    buffers: list[tuple[PPOBuffer, torch.nn.Module]] = []
-    agent = toy_agent(seed)
-    update = agent.update
-
-    def spy(buffer: PPOBuffer) -> dict[str, float]:
-        buffers.append((buffer, copy.deepcopy(agent.critic)))  # the critic that valued the rows
-        return update(buffer)
-
-    agent.update = spy  # type: ignore[method-assign]
-    history = train_ppo(
-        pool,
-        agent,
-        small_cfg(),
-        epochs=2,
-        seed=seed,
-        min_steps_per_task=10,
-        on_transition=lambda i, o, a, r, te, tr, info: transitions.append(
-            (i, o.tolist(), a.tolist(), r, te, tr, _as_list(info.get("final_observation")))
-        ),
-        on_epoch=lambda e, stats: epochs.append((e, stats)),
-        progress=False,
-    )
-    return history, transitions, epochs, buffers
-
-
-def test_train_ppo_calls_back_bootstraps_and_repeats() -> None:
+def test_train_epochs_records_bootstraps_and_repeats() -> None:
     tasks = [t.name for t in all_tasks()[:2]]
     with VectorEnv(tasks, num_workers=1, env_fn=ToyEnv) as pool:
-        history, transitions, epochs, buffers = run_toy(pool, seed=3)
-        again = run_toy(pool, seed=3)  # train_ppo reseeds the pool
-    assert len(transitions) == 2 * 2 * 10  # epochs x tasks x steps per task
+        history, transitions, buffers = run_toy(pool, seed=3)
+        again = run_toy(pool, seed=3)  # train_epochs reseeds the pool
+    assert len(transitions) == 2 * 2 * 10  # epochs x envs x steps per env
     assert [sum(t[0] == i for t in transitions) for i in range(2)] == [20, 20]
     assert all(max(abs(x) for x in t[2]) <= 1 for t in transitions)  # executed = clipped
-    assert [e for e, _ in epochs] == [0, 1] and history[-1]["steps"] == 40
-    for _, stats in epochs:
-        assert len(stats["tasks"]) == 2
-        for task_stats in stats["tasks"]:
-            assert task_stats["episodes"] >= 1  # 10 steps, episodes of at most 7
-            assert 0 <= task_stats["success_rate"] <= 1 and task_stats["mean_return"] <= 0
+    assert len(history) == 2 and all(np.isfinite(v) for h in history for v in h.values())
 
-    # Epoch 0, rows task-major: a truncation bootstraps from V(final obs), a termination does not.
+    # Epoch 0, rows env-major: a truncation bootstraps from V(final obs), a termination does not.
     (buf, critic), gamma = buffers[0], small_cfg().gamma
+    assert buf.num_tasks == 2 and buf.task.tolist() == [0] * 10 + [1] * 10
     truncations = 0
     for k, (i, obs, _, r, term, trunc, final) in enumerate(transitions[:20]):
         row = i * 10 + k // 2
@@ -260,4 +285,4 @@ def test_train_ppo_calls_back_bootstraps_and_repeats() -> None:
     assert truncations >= 1
 
     assert again[1] == transitions
-    assert [h["loss_pi"] for h in again[0]] == [h["loss_pi"] for h in history]
+    assert again[0] == history
