@@ -69,10 +69,10 @@ def launch_from_env(environ: Mapping[str, str] = os.environ) -> Launch | None:
             raise DistributedError(f"{key}={environ[key]!r} is not an integer") from None
 
     if "WORLD_SIZE" in environ:  # torchrun (or a user's own env:// launch)
-        world, rank = number("WORLD_SIZE"), number("RANK") if "RANK" in environ else -1
+        world, rank = number("WORLD_SIZE"), number("RANK") if "RANK" in environ else 0
         local = number("LOCAL_RANK") if "LOCAL_RANK" in environ else 0
         addr, port = environ.get("MASTER_ADDR"), environ.get("MASTER_PORT")
-        if world > 1 and (rank < 0 or not addr or not port):
+        if world > 1 and ("RANK" not in environ or not addr or not port):
             raise DistributedError(
                 f"WORLD_SIZE={world} needs RANK, MASTER_ADDR and MASTER_PORT too (torchrun "
                 "sets them all)"
