@@ -397,7 +397,14 @@ def run_collect(cfg: Any, *, progress: bool = True) -> list[Path]:
     if dataset == "warmstart":
         jobs = [(collect_warmstart_task, (cfg, task, s)) for task, s in seeded]
     else:
-        jobs = _ppo_jobs(cfg, seeded, _ppo_source(cfg, tasks, progress))
+        from compo_offline.behaviour.distributed import launch_from_env
+
+        source = _ppo_source(cfg, tasks, progress)
+        launch = launch_from_env()
+        if launch is not None:  # the ranks that trained the run collect a share of tasks each
+            tasks = tasks[launch.rank :: launch.world_size]
+            seeded = [(task, s) for task, s in seeded if task in tasks]
+        jobs = _ppo_jobs(cfg, seeded, source)
     in_process = cfg.workers <= 1 or len(jobs) <= 1 or dataset == "medium-replay"
     if in_process:
         for function, args in jobs:

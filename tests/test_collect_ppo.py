@@ -3,6 +3,11 @@
 from __future__ import annotations
 
 import json
+import os
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import h5py
@@ -19,6 +24,7 @@ from compo_offline.behaviour.ppo_run import (
 from compo_offline.collect import resolve_tasks, run_collect
 from compo_offline.config import ConfigError, compose
 from compo_offline.data import verify_path
+from compo_offline.data.layout import task_dir
 from compo_offline.data.subsample import subsample_episodes
 from compo_offline.tasks import Task, all_tasks, task_set_label
 
@@ -199,3 +205,52 @@ def test_the_smoke_preset_collects_verified_expert_data(tmp_path: Path) -> None:
         ended = terminals[ends[:-1]]
         assert all(n == 500 for n, t in zip(lengths[:-1], ended, strict=True) if not t)
         assert meta(path)["policy"]["threshold_reached"] is False
+
+
+def _progress(run: Path) -> dict:
+    try:
+        return json.loads((run / PROGRESS).read_text())
+    except (FileNotFoundError, json.JSONDecodeError):
+        return {}
+
+
+@pytest.mark.slow
+@pytest.mark.sim
+def test_a_two_rank_run_killed_with_kill_9_resumes_and_finishes(tmp_path: Path) -> None:
+    tasks = ["IIWA_Box_None_PickPlace", "Kinova3_Box_None_PickPlace"]  # 50-step episodes
+    overrides = [f"data.root={tmp_path / 'data'}", f"paths.runs={tmp_path / 'runs'}",
+                 f"tasks=[{','.join(tasks)}]", *TINY, "behaviour.steps=2000",
+                 "behaviour.success_targets.medium=1.1", "transitions_per_task=60",
+                 "workers=1"]  # fmt: skip
+    run = ppo_run_dir(config(tmp_path, "expert", *overrides), [Task.parse(t) for t in tasks])
+    command = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2",
+               "-m", "compo_offline", "collect", "--dataset", "expert", *overrides]  # fmt: skip
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parent.parent)}
+    log = (tmp_path / "first.log").open("w")
+    first = subprocess.Popen(command, env=env, stdout=log, stderr=subprocess.STDOUT,
+                             start_new_session=True)  # fmt: skip
+    deadline = time.monotonic() + 600
+    while _progress(run).get("epochs_done", 0) < 3 and first.poll() is None:
+        assert time.monotonic() < deadline, (tmp_path / "first.log").read_text()[-3000:]
+        time.sleep(0.05)
+    os.killpg(first.pid, signal.SIGKILL)  # torchrun and both ranks, as a lost node would
+    first.wait()
+    killed_at = _progress(run)
+    assert not killed_at["finished"], "the run ended before it was killed"
+
+    again = subprocess.run(command, env=env, capture_output=True, text=True, timeout=900)
+    assert again.returncode == 0, again.stderr[-3000:]
+    progress = _progress(run)
+    assert progress["finished"] and progress["epochs_done"] == 20 > killed_at["epochs_done"]
+    assert progress["world_size"] == 2
+    for name in tasks:  # 20 epochs x 50 rows of each task, every episode recorded once
+        assert progress["tasks"][name]["replay"]["rows"] == 1000
+        with h5py.File(replay_file(run, Task.parse(name))) as f:
+            observations, timeouts = f["observations"][:], f["timeouts"][:].astype(bool)
+        assert len(observations) == 1000
+        assert np.flatnonzero(timeouts).tolist() == list(range(49, 1000, 50))
+        assert len(np.unique(observations[::50], axis=0)) == 20
+        data = task_dir(tmp_path / "data", "expert", Task.parse(name)) / "data.hdf5"
+        assert verify_path(data, expect_rows=60).errors == []  # collected by its rank
+    epochs = [int(line.split(",")[0]) for line in (run / "metrics.csv").read_text().split()[1:]]
+    assert epochs == list(range(20))

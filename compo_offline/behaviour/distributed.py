@@ -170,14 +170,12 @@ class Ranks:
 
 
 @contextmanager
-def ranks_of_launch(
-    device: torch.device, environ: Mapping[str, str] = os.environ
-) -> Iterator[Ranks]:
+def ranks_of_launch(device: torch.device) -> Iterator[Ranks]:
     """The ranks of this launch (a world of one without a launcher), torn down on exit.
 
     CUDA ranks take the device of their local rank with nccl; CPU ranks use gloo.
     """
-    launch = launch_from_env(environ)
+    launch = launch_from_env()
     if launch is None:
         yield Ranks(device=device)
         return
@@ -188,12 +186,12 @@ def ranks_of_launch(
     if cuda:
         device = torch.device("cuda", launch.local_rank % torch.cuda.device_count())
         torch.cuda.set_device(device)
+    # env:// reads these; under torchrun they are its own (its agent may host the store)
+    for key, value in (("MASTER_ADDR", launch.master_addr), ("MASTER_PORT", launch.master_port),
+                       ("RANK", launch.rank), ("WORLD_SIZE", launch.world_size)):  # fmt: skip
+        os.environ.setdefault(key, str(value))
     torch.distributed.init_process_group(
-        "nccl" if cuda else "gloo",
-        init_method=f"tcp://{launch.master_addr}:{launch.master_port}",
-        rank=launch.rank,
-        world_size=launch.world_size,
-        timeout=TIMEOUT,
+        "nccl" if cuda else "gloo", init_method="env://", timeout=TIMEOUT
     )
     try:
         yield Ranks(launch.rank, launch.world_size, device)
