@@ -17,6 +17,12 @@ and the bare `env.step` rate of the same pool (random actions, same tasks and wo
     .venv/bin/python scripts/bench_collect.py curve --steps 200000 --png docs/ppo_4task_curve.png
     .venv/bin/python scripts/bench_collect.py throughput --rows 5000
     .venv/bin/python scripts/bench_collect.py speed --steps 48000 --anchor-tree ../main-cb93ec0
+
+learning: plots a PPO run's per-task mean return and success (its window) against env steps,
+from the run's `task_metrics.csv`, with the medium and expert targets, and prints when each task
+first reached each target.
+
+    .venv/bin/python scripts/bench_collect.py learning --run RUN --png docs/ppo_learning_curve.png
 """
 
 from __future__ import annotations
@@ -247,6 +253,44 @@ def speed(args: argparse.Namespace) -> None:
               f"{rate / bare:.2f} (bare {bare:.0f}) |", flush=True)  # fmt: skip
 
 
+def learning(args: argparse.Namespace) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    run = Path(args.run)
+    with (run / "task_metrics.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    progress = json.loads((run / "progress.json").read_text())
+    with (run / "metrics.csv").open() as f:
+        seconds = sum(float(r["seconds"]) for r in csv.DictReader(f))
+    names = list(dict.fromkeys(r["task"] for r in rows))
+    fig, (ret_ax, ok_ax) = plt.subplots(1, 2, figsize=(11, 4))
+    for i, name in enumerate(names):
+        mine = [r for r in rows if r["task"] == name]
+        steps = [int(r["steps"]) for r in mine]
+        ret_ax.plot(steps, [float(r["mean_return"]) for r in mine], color=f"C{i}", label=name)
+        ok_ax.plot(steps, [float(r["success"]) for r in mine], color=f"C{i}", label=name)
+    for name, target in progress["success_targets"].items():
+        ok_ax.axhline(target, color="grey", linestyle=":", linewidth=1)
+        ok_ax.text(0, target, f" {name}", va="bottom", fontsize=8, color="grey")
+    ret_ax.set_xlabel("env steps (all tasks)")
+    ret_ax.set_ylabel("mean episode return of the epoch (dense)")
+    ok_ax.set_xlabel("env steps (all tasks)")
+    ok_ax.set_ylabel(f"success over the last {progress['success_window']} episodes")
+    ok_ax.set_ylim(-0.02, 1.02)
+    ret_ax.legend(fontsize=8)
+    fig.suptitle(f"{args.title} ({progress['steps']:,} steps, {seconds / 3600:.1f} h of epochs)")
+    fig.tight_layout()
+    Path(args.png).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(args.png, dpi=100)
+    print(f"{progress['steps']:,} steps, {progress['epochs_done']} epochs, {seconds:.0f} s")
+    for name, state in progress["tasks"].items():
+        print(f"{name}: success {state['success']}, targets {state['targets']}")
+    print(f"wrote {args.png}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="bench")  # none: both, with their defaults
@@ -264,6 +308,10 @@ def main() -> None:
     s.add_argument("--anchor-tree", help="an older checkout to time the same run with")
     s.add_argument("--anchor-label", default="cb93ec0")
     s.add_argument("--bare-steps", type=int, default=8000)
+    lr = sub.add_parser("learning")
+    lr.add_argument("--run", required=True, help="a PPO run directory")
+    lr.add_argument("--png", default="docs/ppo_learning_curve.png")
+    lr.add_argument("--title", default="Multi-task PPO learning run")
     t = sub.add_parser("throughput")
     t.add_argument("--rows", type=int, default=5000)
     args = parser.parse_args()
@@ -271,7 +319,8 @@ def main() -> None:
         throughput(parser.parse_args(["throughput"]))
         curve(parser.parse_args(["curve"]))
     else:
-        {"curve": curve, "throughput": throughput, "speed": speed}[args.bench](args)
+        benches = {"curve": curve, "throughput": throughput, "speed": speed, "learning": learning}
+        benches[args.bench](args)
 
 
 if __name__ == "__main__":

@@ -352,6 +352,11 @@ class PPORun:
         if self.finished and self._complete():
             return
         index = {t.name: i for i, t in enumerate(self.tasks)}
+        if ranks.world_size > len(self.tasks):
+            raise BehaviourRunError(
+                f"{ranks.world_size} ranks for {len(self.tasks)} tasks: each rank needs a task; "
+                f"launch at most {len(self.tasks)}"
+            )
         mine = ranks.share(self.tasks)
         self._repair_replays(mine)
         n = len(self.tasks)
