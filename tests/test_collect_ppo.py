@@ -207,6 +207,19 @@ def test_the_smoke_preset_collects_verified_expert_data(tmp_path: Path) -> None:
         assert meta(path)["policy"]["threshold_reached"] is False
 
 
+def _rank_pid(launcher: int, rank: int) -> int | None:
+    """The pid of the torchrun worker of `rank` under the launcher process `launcher`."""
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            ppid = int(stat.read_text().rsplit(")", 1)[1].split()[1])
+            environ = (stat.parent / "environ").read_bytes().split(b"\0")
+        except (OSError, IndexError, ValueError):
+            continue  # gone meanwhile
+        if ppid == launcher and f"RANK={rank}".encode() in environ:
+            return int(stat.parent.name)
+    return None
+
+
 def _progress(run: Path) -> dict:
     try:
         return json.loads((run / PROGRESS).read_text())
@@ -227,14 +240,15 @@ def test_a_two_rank_run_killed_with_kill_9_resumes_and_finishes(tmp_path: Path) 
                "-m", "compo_offline", "collect", "--dataset", "expert", *overrides]  # fmt: skip
     env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parent.parent)}
     log = (tmp_path / "first.log").open("w")
-    first = subprocess.Popen(command, env=env, stdout=log, stderr=subprocess.STDOUT,
-                             start_new_session=True)  # fmt: skip
+    first = subprocess.Popen(command, env=env, stdout=log, stderr=subprocess.STDOUT)
     deadline = time.monotonic() + 600
     while _progress(run).get("epochs_done", 0) < 3 and first.poll() is None:
         assert time.monotonic() < deadline, (tmp_path / "first.log").read_text()[-3000:]
         time.sleep(0.05)
-    os.killpg(first.pid, signal.SIGKILL)  # torchrun and both ranks, as a lost node would
-    first.wait()
+    rank_1 = _rank_pid(first.pid, 1)
+    assert rank_1 is not None, (tmp_path / "first.log").read_text()[-3000:]
+    os.kill(rank_1, signal.SIGKILL)
+    assert first.wait(timeout=300) != 0  # torchrun stops rank 0 and fails
     killed_at = _progress(run)
     assert not killed_at["finished"], "the run ended before it was killed"
 

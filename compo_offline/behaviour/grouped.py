@@ -33,10 +33,10 @@ from compo_offline.tasks import COMPOSITIONAL_CHAIN, ObservationLayout
 class _AxisGroups:
     """One axis: the modules present, each one's rows (padded), and where each row landed."""
 
-    modules: torch.Tensor  # (k,) module indices, ascending
-    all_modules: bool  # k == 4: the stacked weights are used as they are
+    modules: slice | torch.Tensor  # the present modules: a slice (a view) when consecutive
     gather: torch.Tensor  # (k, width) batch row of each slot; padding points at row B
     flat: torch.Tensor  # (B,) slot of each row in the (k * width) grouped rows
+    padded: bool  # some slot is padding (the modules' row counts differ)
 
     @staticmethod
     def from_one_hot(one_hot: torch.Tensor) -> _AxisGroups:
@@ -54,7 +54,10 @@ class _AxisGroups:
         flat = position[module] * width + slot
         gather = torch.full((len(modules), width), rows, dtype=torch.long, device=module.device)
         gather.view(-1)[flat] = torch.arange(rows, device=module.device)
-        return _AxisGroups(modules, len(modules) == n_modules, gather, flat)
+        present = [int(m) for m in modules]
+        consecutive = present == list(range(present[0], present[-1] + 1)) if present else True
+        chosen = slice(present[0], present[-1] + 1) if present and consecutive else modules
+        return _AxisGroups(chosen, gather, flat, gather.numel() > rows)
 
 
 @dataclass(frozen=True)
@@ -73,7 +76,7 @@ class Groups:
         ]
         links = []
         for before, groups in itertools.pairwise(axes):
-            # a padding slot (row B) reads the zero row after the previous grouped rows
+            # a padding slot (row B) reads a zero row after the previous grouped rows
             end = torch.tensor([before.gather.numel()], device=obs.device)
             links.append(torch.cat([before.flat, end])[groups.gather])
         return Groups(axes, links)
@@ -111,35 +114,37 @@ class GroupedBatch:
             self._own = []
             for axis, axis_groups in zip(COMPOSITIONAL_CHAIN, groups.axes, strict=True):
                 own = self.obs[:, net.layout.groups[MODULE_INPUTS[axis]]]
-                padded = torch.cat([own, own.new_zeros(1, own.shape[1])])
-                self._own.append(padded[axis_groups.gather])
+                self._own.append(_pad(own, axis_groups.padded)[axis_groups.gather])
         prev: torch.Tensor | None = None
         for k, (axis, axis_groups) in enumerate(zip(COMPOSITIONAL_CHAIN, groups.axes, strict=True)):
             if prev is not None:  # the previous axis' output, regrouped for this one
-                flat = torch.cat([prev.flatten(0, 1), prev.new_zeros(1, prev.shape[-1])])
-                prev = flat[groups.links[k - 1]]
-            modules = None if axis_groups.all_modules else axis_groups.modules
+                prev = _pad(prev.flatten(0, 1), axis_groups.padded)[groups.links[k - 1]]
             output_act = net.output_act if axis == "robot" else None
-            prev = _present_modules(net.stack(axis), modules, self._own[k], prev, output_act)
+            prev = _present_modules(
+                net.stack(axis), axis_groups.modules, self._own[k], prev, output_act
+            )
         assert prev is not None
         return prev.flatten(0, 1)[groups.axes[-1].flat]
 
 
+def _pad(rows: torch.Tensor, padded: bool) -> torch.Tensor:
+    """`rows` and, where a gather holds padding slots, the zero row they read."""
+    return torch.cat([rows, rows.new_zeros(1, rows.shape[1])]) if padded else rows
+
+
 def _present_modules(
     stack: ModuleStack,
-    modules: torch.Tensor | None,
+    modules: slice | torch.Tensor,
     own: torch.Tensor,
     prev: torch.Tensor | None,
     output_act: nn.Module | None,
 ) -> torch.Tensor:
-    """`stack(own, prev, output_act)` with the weights of `modules` only (None: all four)."""
+    """`stack(own, prev, output_act)` with the weights of `modules` only."""
 
     def linear(layer: nn.Module, x: torch.Tensor) -> torch.Tensor:
         assert isinstance(layer, StackedLinear)
-        weight: torch.Tensor = layer.weight
-        bias: torch.Tensor = layer.bias
-        if modules is not None:
-            weight, bias = weight[modules], bias[modules]
+        weight: torch.Tensor = layer.weight[modules]
+        bias: torch.Tensor = layer.bias[modules]
         return torch.baddbmm(bias.unsqueeze(1), x, weight)
 
     x = own
