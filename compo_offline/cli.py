@@ -12,6 +12,7 @@ from typing import Annotated, Any, TypeVar
 
 import typer
 
+from compo_offline import datasets
 from compo_offline.errors import ReportedError, UserError
 
 app = typer.Typer(
@@ -38,7 +39,10 @@ Multirun = Annotated[
     ),
 ]
 DatasetOpt = Annotated[
-    str | None, typer.Option("--dataset", help="Same as dataset=...", show_default=False)
+    str | None,
+    typer.Option(
+        "--dataset", help=f"Same as dataset=... ({', '.join(datasets.NAMES)}).", show_default=False
+    ),
 ]
 SamplingOpt = Annotated[
     str | None, typer.Option("--sampling", help="Same as sampling=...", show_default=False)
@@ -47,7 +51,23 @@ ElementOpt = Annotated[
     str | None, typer.Option("--element", help="Same as element=...", show_default=False)
 ]
 SeedOpt = Annotated[int | None, typer.Option("--seed", help="Same as seed=...", show_default=False)]
-AlgoOpt = Annotated[str | None, typer.Option("--algo", help="Same as algo=...", show_default=False)]
+
+
+def _algo_options() -> str:
+    """The `algo=` choices: conf/algo's options, one per registered algorithm and its cp_ version.
+
+    Read from the config group, not the registry, so that `compo --help` imports no torch;
+    tests/algos checks that the two agree.
+    """
+    from compo_offline.resources import conf_dir
+
+    return ", ".join(sorted(path.stem for path in (conf_dir() / "algo").glob("*.yaml")))
+
+
+AlgoOpt = Annotated[
+    str | None,
+    typer.Option("--algo", help=f"Same as algo=...: {_algo_options()}.", show_default=False),
+]
 
 F = TypeVar("F", bound=Callable[..., Any])
 
@@ -151,7 +171,10 @@ def split(
         typer.echo(str(written))
 
 
-@app.command()
+@app.command(
+    help=f"Collect a dataset with its behaviour agent: {datasets.help_line(collectable=True)}.",
+    short_help="Collect a dataset: " + ", ".join(datasets.collected_by()) + ".",
+)
 @_user_errors
 def collect(
     overrides: Overrides = None,
@@ -159,7 +182,7 @@ def collect(
     seed: SeedOpt = None,
     multirun: Multirun = False,
 ) -> None:
-    """Collect expert, medium, medium-replay (multi-task PPO), warmstart (SAC) or scripted data."""
+    """Collect a dataset (the help text lists them from compo_offline.datasets)."""
     from compo_offline.collect import run_collect
     from compo_offline.config import compose
 
@@ -193,7 +216,8 @@ def train(
         _sweep("train", args, resume=resume)
         return
     from compo_offline.config import compose
-    from compo_offline.train import TrainingInterrupted, run_dir, run_train
+    from compo_offline.runs import run_dir
+    from compo_offline.train import TrainingInterrupted, run_train
 
     cfg = compose("train", args)
     try:
@@ -358,7 +382,7 @@ def parse_task_selection(args: list[str] | None) -> list[str] | None:
 def data_export(
     root: DataPath,
     dataset: Annotated[
-        str, typer.Option("--dataset", help="expert, medium, warmstart, random, medium-replay.")
+        str, typer.Option("--dataset", help=", ".join(datasets.NAMES) + " (or a folder name).")
     ],
     fmt: Annotated[str, typer.Option("--format", help="minari or npz.")],
     out: Annotated[str, typer.Option("--out", help="The .npz file, or the Minari datasets root.")],

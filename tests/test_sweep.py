@@ -70,6 +70,23 @@ def test_a_joblib_sweep_writes_every_run_directory_and_the_index(
     assert list(cwd.iterdir()) == []
 
 
+def test_the_mini_paper_is_12_jobs_on_one_split(
+    tmp_path: Path, cwd: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    seen = no_run(monkeypatch)
+    result = run_sweep("train", ["experiment=mini_paper", f"paths.runs={tmp_path}"])
+    assert not result.failed and len(result.jobs) == 12
+    assert {(c.dataset.name, c.sampling.name, c.element, c.split_seed) for c in seen} == {
+        ("scripted", "smallscale", "Box", 0)
+    }
+    assert sorted((c.algo.kind, c.network.name, c.seed) for c in seen) == sorted(
+        (kind, network, seed)
+        for kind in ("bc", "iql")
+        for network in ("mlp", "compositional")
+        for seed in range(3)
+    )
+
+
 def test_a_submitit_local_sweep_runs_to_completion(
     runner: CliRunner, data_root: Path, split_file: Path, tmp_path: Path, cwd: Path
 ) -> None:
@@ -140,27 +157,51 @@ def test_report_tabulates_an_evaluated_sweep(
     assert list(cwd.iterdir()) == []
 
 
-PRESETS = sorted(
-    p.stem for p in (conf_dir() / "experiment").glob("*.yaml") if "hydra:" in p.read_text()
+def sweep_params(preset: str) -> dict[str, list[str]]:
+    """The composed `hydra.sweeper.params` of a preset, each as its list of values."""
+    from hydra import compose as hydra_compose
+    from hydra import initialize_config_dir
+
+    with initialize_config_dir(config_dir=str(conf_dir()), version_base="1.3"):
+        cfg = hydra_compose("train", [f"experiment={preset}"], return_hydra_config=True)
+    return {str(k): str(v).split(",") for k, v in (cfg.hydra.sweeper.get("params") or {}).items()}
+
+
+PAPER = {"algo": ["bc", "iql", "cp_bc", "cp_iql"], "seed": ["0", "1", "2"]}
+
+
+@pytest.mark.parametrize(
+    ("preset", "own"),
+    [
+        ("paper_sweep", {}),
+        ("compositional_warmstart_expert", {}),
+        ("uniform", {"dataset": ["expert", "medium", "medium-replay", "warmstart"]}),
+        ("restricted", {"element": ["IIWA", "PickPlace", "Hollowbox", "ObjectWall"]}),
+    ],
 )
-
-
-@pytest.mark.parametrize("preset", PRESETS)
-def test_every_paper_preset_sweeps_4_algorithms_by_3_seeds(preset: str) -> None:
-    params = OmegaConf.load(conf_dir() / "experiment" / f"{preset}.yaml").hydra.sweeper.params
-    assert dict(params) == {"algo": "bc,iql,cp_bc,cp_iql", "seed": "0,1,2"}
-    family, _, element = preset.partition("_")
-    cfg = compose("train", [f"experiment={preset}", "algo=cp_iql", "seed=2"])
+def test_every_paper_preset_sweeps_4_algorithms_by_3_seeds(
+    preset: str, own: dict[str, list[str]]
+) -> None:
+    assert sweep_params(preset) == {**own, **PAPER}  # its own key varies slowest
+    extra = ["element=PickPlace"] if preset == "restricted" else []
+    cfg = compose("train", [f"experiment={preset}", "algo=cp_iql", "seed=2", *extra])
+    family = {"uniform": "uniform", "restricted": "restricted"}.get(preset, cfg.sampling.name)
     assert (cfg.sampling.name, cfg.network.name, cfg.seed) == (family, "compositional", 2)
-    if family == "restricted":
-        assert cfg.element == element
 
 
-def test_a_preset_is_one_sweep_of_12_jobs(
+def test_the_presets_with_a_sweep_are_these() -> None:
+    presets = [p.stem for p in (conf_dir() / "experiment").glob("*.yaml")]
+    assert sorted(p for p in presets if sweep_params(p)) == [
+        "compositional_warmstart_expert", "mini_paper", "paper_sweep", "restricted", "uniform",
+    ]  # fmt: skip
+
+
+def test_a_preset_cell_is_one_sweep_of_12_jobs(
     tmp_path: Path, cwd: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     seen = no_run(monkeypatch)
-    result = run_sweep("train", ["experiment=restricted_IIWA", f"paths.runs={tmp_path}"])
+    overrides = ["experiment=restricted", "element=IIWA", f"paths.runs={tmp_path}"]
+    result = run_sweep("train", overrides)  # the command line's element wins over the list
     assert not result.failed and len(result.jobs) == 12
     assert sorted((c.algo.kind, c.network.name, c.seed) for c in seen) == sorted(
         (kind, network, seed)
@@ -171,6 +212,35 @@ def test_a_preset_is_one_sweep_of_12_jobs(
     assert {c.element for c in seen} == {"IIWA"}
     assert len({job["output"] for job in result.jobs}) == 12
     assert result.index == result.sweep_dir / "index.jsonl"
+    assert list(cwd.iterdir()) == []
+
+
+def test_a_folded_preset_sweeps_its_table_block_by_block(
+    tmp_path: Path, cwd: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    seen = no_run(monkeypatch)
+    overrides = ["experiment=uniform", "algo=bc", "seed=0", f"paths.runs={tmp_path}"]
+    result = run_sweep("train", overrides)
+    assert not result.failed
+    assert [(c.dataset.name, c.dataset.folder, c.sampling.name) for c in seen] == [
+        ("expert", "expert", "uniform"),
+        ("medium", "medium", "uniform"),
+        ("medium-replay", "medium-replay-subsampled", "uniform"),
+        ("warmstart", "warmstart", "uniform"),
+    ]
+
+
+def test_the_sweep_folder_follows_paths_runs_whatever_its_characters(
+    tmp_path: Path, cwd: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    seen = no_run(monkeypatch)
+    runs = tmp_path / "it's a, runs=folder"
+    result = run_sweep("train", ["seed=0,1", f'paths.runs="{runs}"'])  # quoted as on a shell
+    assert len(seen) == 2 and not result.failed
+    assert result.sweep_dir.parent == runs / "sweeps" / "train"
+    assert sorted(p.name for p in result.sweep_dir.iterdir()) == [
+        "0", "1", "index.jsonl", "jobs", "multirun.yaml",
+    ]  # fmt: skip
     assert list(cwd.iterdir()) == []
 
 
@@ -216,6 +286,7 @@ def test_shorthand_options_become_sweep_overrides(
         (["seed=0,1", "train.steps=0"], "error: job 0 (seed=0): train.steps=0 is out of range"),
         (["seed=0,-1"], "error: job 1 (seed=-1): seed must be >= 0"),
         (["seed=glob(*)"], "error: the sweep seed=glob(*) expands to no job"),
+        (["debug=smoke"], "error: debug=smoke does not apply to compo train: it sets tasks"),
     ],
 )  # fmt: skip
 def test_bad_sweep_values_are_one_line_before_any_job_starts(

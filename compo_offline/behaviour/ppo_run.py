@@ -56,6 +56,7 @@ from compo_offline.data import DatasetWriter
 from compo_offline.data.layout import task_dir
 from compo_offline.errors import UserError
 from compo_offline.io import FolderLock, atomic_write_text
+from compo_offline.runs import ppo_run_dir, resolve_device
 from compo_offline.tasks import ACTION_DIM, OBS_DIM, Task, task_set_label
 from compo_offline.threads import use_threads
 
@@ -78,12 +79,6 @@ TASK_METRIC_KEYS: Final = ("epoch", "steps", "task", "episodes", "mean_return", 
 
 class BehaviourRunError(UserError):
     """A PPO run that cannot be used: changed config, missing tasks, not a run directory."""
-
-
-def ppo_run_dir(cfg: Any, tasks: list[Task]) -> Path:
-    """`<paths.runs>/behaviour/ppo/<task-set label>/seed_<n>`."""
-    seed = 0 if cfg.seed is None else int(cfg.seed)
-    return Path(cfg.paths.runs) / "behaviour" / "ppo" / task_set_label(tasks) / f"seed_{seed}"
 
 
 @dataclass(frozen=True)
@@ -318,8 +313,6 @@ class PPORun:
 
         Under torchrun or srun every rank calls this with the same config.
         """
-        from compo_offline.train import resolve_device
-
         device = resolve_device(self.cfg.device)
         with ranks_of_launch(device) as ranks, contextlib.ExitStack() as lock:
             error: UserError | None = None
