@@ -121,7 +121,9 @@ def _imports(path: Path) -> set[str]:
     return {m for m in found if m.startswith("compo_offline")}
 
 
-@pytest.mark.parametrize("module", ["train", "evaluate", "runs", "report", "sweep"])
+@pytest.mark.parametrize(
+    "module", ["train", "evaluate", "runs", "report", "sweep", "collect", "behaviour.ppo_run"]
+)
 def test_the_run_modules_import_no_cycle(module: str) -> None:
     """No chain of imports (lazy ones included) leads from a run module back to itself."""
     graph = {
