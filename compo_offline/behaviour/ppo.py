@@ -191,13 +191,15 @@ class MultiTaskPPO:
         self.pi_optimizer = torch.optim.Adam(self.actor.parameters(), lr=cfg.pi_lr)
         self.v_optimizer = torch.optim.Adam(self.critic.parameters(), lr=cfg.vf_lr)
 
+    def tensor(self, obs: npt.ArrayLike | torch.Tensor) -> torch.Tensor:
+        """Observations as float32 on the agent's device."""
+        if isinstance(obs, torch.Tensor):
+            return obs.to(self.device, torch.float32)
+        return torch.as_tensor(np.asarray(obs), dtype=torch.float32, device=self.device)
+
     def batch(self, obs: npt.ArrayLike | torch.Tensor) -> GroupedBatch:
         """Observations on the agent's device, grouped for repeated network calls."""
-        if isinstance(obs, torch.Tensor):
-            return GroupedBatch(obs.to(self.device, torch.float32))
-        return GroupedBatch(
-            torch.as_tensor(np.asarray(obs), dtype=torch.float32, device=self.device)
-        )
+        return GroupedBatch(self.tensor(obs))
 
     @torch.no_grad()
     def explore(
@@ -386,7 +388,7 @@ def train_epochs(
                     recorder.record(obs[e], executed[e], float(rewards[e]), bool(terminated[e]),
                                     bool(truncated[e]), step_info(infos[e]))  # fmt: skip
                 obs = next_obs
-                batch = batch.regrouped(torch.as_tensor(obs, device=agent.device))
+                batch = batch.regrouped(agent.tensor(obs))
         rollout_s = time.perf_counter() - start
         # GAE: V(s_{t+1}) inside episodes, V(final obs) at truncations, V(next obs) at the cut
         next_val[:-1] = val_buf[1:]
