@@ -9,8 +9,20 @@ throughput: `compo collect --dataset expert` collection from one snapshot (stoch
 writer with fsync per episode) in env steps/s with workers=1 and workers=2 over 4 tasks, next to
 the bare env.step rate of the same tasks in one process (the anchor).
 
+speed: the PPO run's whole-run env steps/s (`PPORun.train`, the curve's settings, each run in a
+fresh process) of this checkout, with `behaviour.envs_per_task` 1 and `--envs-per-task`, against
+the same run of an older checkout (`--anchor-tree`, e.g. a `git worktree` of the commit to beat),
+and the bare `env.step` rate of the same pool (random actions, same tasks and workers).
+
     .venv/bin/python scripts/bench_collect.py curve --steps 200000 --png docs/ppo_4task_curve.png
     .venv/bin/python scripts/bench_collect.py throughput --rows 5000
+    .venv/bin/python scripts/bench_collect.py speed --steps 48000 --anchor-tree ../main-cb93ec0
+
+learning: plots a PPO run's per-task mean return and success (its window) against env steps,
+from the run's `task_metrics.csv`, with the medium and expert targets, and prints when each task
+first reached each target.
+
+    .venv/bin/python scripts/bench_collect.py learning --run RUN --png docs/ppo_learning_curve.png
 """
 
 from __future__ import annotations
@@ -19,7 +31,10 @@ import argparse
 import csv
 import datetime
 import json
+import os
 import platform
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -165,6 +180,117 @@ def throughput(args: argparse.Namespace) -> None:
         print(f"| collect expert, workers={workers} | {rate:.0f} | {rate / anchor:.2f}x |")
 
 
+# Runs one PPO training in the checkout on sys.path and prints its wall time (spawn-safe).
+RUN_PPO = """
+import json, sys, time
+from compo_offline.behaviour.ppo_run import PPORun
+from compo_offline.config import compose
+from compo_offline.tasks import Task
+
+if __name__ == "__main__":
+    cfg = compose("collect", json.loads(sys.argv[1]))
+    run = PPORun(cfg, [Task.parse(t) for t in cfg.tasks])
+    start = time.perf_counter()
+    run.train(progress=False)
+    print(json.dumps({"seconds": time.perf_counter() - start, "steps": run.steps}))
+"""
+
+
+def timed_run(tree: Path, overrides: list[str]) -> dict[str, float]:
+    """Wall time and env steps of one PPO run of the checkout `tree`, in a fresh interpreter."""
+    env = {**os.environ, "PYTHONPATH": str(tree)}
+    out = subprocess.run(
+        [sys.executable, "-c", RUN_PPO, json.dumps(overrides)],
+        cwd=tree, env=env, capture_output=True, text=True, check=False,
+    )  # fmt: skip
+    if out.returncode:
+        raise SystemExit(f"the PPO run in {tree} failed:\n{out.stderr[-3000:]}")
+    result: dict[str, float] = json.loads(out.stdout.strip().splitlines()[-1])
+    return result
+
+
+def bare_rate(tasks: list[str], workers: int, steps: int) -> float:
+    """env.step rate (steps/s, all envs together) of a pool of `tasks`, random actions."""
+    from compo_offline.envs import VectorEnv
+
+    with VectorEnv(tasks, num_workers=workers) as pool:
+        pool.reset(seed=0)
+        rng = np.random.default_rng(0)
+        shape = (pool.num_envs, *pool.single_action_space.shape)
+        pool.step(rng.uniform(-1, 1, shape))  # numba compile outside the timing
+        start = time.perf_counter()
+        for _ in range(steps // pool.num_envs):
+            pool.step(rng.uniform(-1, 1, shape))
+        return (steps // pool.num_envs) * pool.num_envs / (time.perf_counter() - start)
+
+
+def speed(args: argparse.Namespace) -> None:
+    root = Path(tempfile.mkdtemp(prefix="bench-ppo-speed-"))
+    here = Path(__file__).resolve().parent.parent
+    base = ["dataset=expert", f"tasks=[{','.join(TASKS)}]", f"behaviour.steps={args.steps}",
+            "behaviour.success_targets.medium=2.0", f"workers={args.workers}",
+            "seed=0"]  # fmt: skip
+    runs: list[tuple[str, Path, list[str], int]] = []
+    if args.anchor_tree:
+        runs.append(("anchor: " + args.anchor_label, Path(args.anchor_tree).resolve(), [], 1))
+    runs.append(("this checkout", here, ["behaviour.envs_per_task=1"], 1))
+    if args.envs_per_task > 1:
+        k = args.envs_per_task
+        runs.append(
+            (f"this checkout, envs_per_task={k}", here, [f"behaviour.envs_per_task={k}"], k)
+        )
+    print(f"# {datetime.date.today()} {platform.processor() or platform.machine()}, "
+          f"{os.cpu_count()} CPUs, {args.steps} steps, workers={args.workers}")  # fmt: skip
+    print("| run | wall s | env steps/s | × anchor | × bare env.step (same pool) |")
+    print("|---|---:|---:|---:|---:|")
+    anchor = None
+    for i, (label, tree, extra, k) in enumerate(runs):
+        result = timed_run(tree, [*base, f"paths.runs={root / f'run{i}'}", *extra])
+        rate = result["steps"] / result["seconds"]
+        anchor = anchor or rate
+        bare = bare_rate([t for t in TASKS for _ in range(k)], args.workers, args.bare_steps)
+        print(f"| {label} | {result['seconds']:.0f} | {rate:.0f} | {rate / anchor:.2f} | "
+              f"{rate / bare:.2f} (bare {bare:.0f}) |", flush=True)  # fmt: skip
+
+
+def learning(args: argparse.Namespace) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    run = Path(args.run)
+    with (run / "task_metrics.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    progress = json.loads((run / "progress.json").read_text())
+    with (run / "metrics.csv").open() as f:
+        seconds = sum(float(r["seconds"]) for r in csv.DictReader(f))
+    names = list(dict.fromkeys(r["task"] for r in rows))
+    fig, (ret_ax, ok_ax) = plt.subplots(1, 2, figsize=(11, 4))
+    for i, name in enumerate(names):
+        mine = [r for r in rows if r["task"] == name]
+        steps = [int(r["steps"]) for r in mine]
+        ret_ax.plot(steps, [float(r["mean_return"]) for r in mine], color=f"C{i}", label=name)
+        ok_ax.plot(steps, [float(r["success"]) for r in mine], color=f"C{i}", label=name)
+    for name, target in progress["success_targets"].items():
+        ok_ax.axhline(target, color="grey", linestyle=":", linewidth=1)
+        ok_ax.text(0, target, f" {name}", va="bottom", fontsize=8, color="grey")
+    ret_ax.set_xlabel("env steps (all tasks)")
+    ret_ax.set_ylabel("mean episode return of the epoch (dense)")
+    ok_ax.set_xlabel("env steps (all tasks)")
+    ok_ax.set_ylabel(f"success over the last {progress['success_window']} episodes")
+    ok_ax.set_ylim(-0.02, 1.02)
+    ret_ax.legend(fontsize=8)
+    fig.suptitle(f"{args.title} ({progress['steps']:,} steps, {seconds / 3600:.1f} h of epochs)")
+    fig.tight_layout()
+    Path(args.png).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(args.png, dpi=100)
+    print(f"{progress['steps']:,} steps, {progress['epochs_done']} epochs, {seconds:.0f} s")
+    for name, state in progress["tasks"].items():
+        print(f"{name}: success {state['success']}, targets {state['targets']}")
+    print(f"wrote {args.png}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="bench")  # none: both, with their defaults
@@ -175,6 +301,17 @@ def main() -> None:
     c.add_argument("--threads", type=int, default=1, help="torch threads of the PPO update")
     c.add_argument("--random-episodes", type=int, default=10)
     c.add_argument("--png", default="docs/ppo_4task_curve.png")
+    s = sub.add_parser("speed")
+    s.add_argument("--steps", type=int, default=48_000)
+    s.add_argument("--workers", type=int, default=2)
+    s.add_argument("--envs-per-task", type=int, default=4)
+    s.add_argument("--anchor-tree", help="an older checkout to time the same run with")
+    s.add_argument("--anchor-label", default="cb93ec0")
+    s.add_argument("--bare-steps", type=int, default=8000)
+    lr = sub.add_parser("learning")
+    lr.add_argument("--run", required=True, help="a PPO run directory")
+    lr.add_argument("--png", default="docs/ppo_learning_curve.png")
+    lr.add_argument("--title", default="Multi-task PPO learning run")
     t = sub.add_parser("throughput")
     t.add_argument("--rows", type=int, default=5000)
     args = parser.parse_args()
@@ -182,7 +319,8 @@ def main() -> None:
         throughput(parser.parse_args(["throughput"]))
         curve(parser.parse_args(["curve"]))
     else:
-        {"curve": curve, "throughput": throughput}[args.bench](args)
+        benches = {"curve": curve, "throughput": throughput, "speed": speed, "learning": learning}
+        benches[args.bench](args)
 
 
 if __name__ == "__main__":
