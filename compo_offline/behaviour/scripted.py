@@ -75,6 +75,7 @@ _DAMPING_6: Final = DAMPING**2 * np.eye(6)
 PLATE_TILT: Final = math.radians(60)  # about x
 DUMBBELL_TILT: Final = math.radians(58)  # about y: the fingers clear the top disc from 54°
 SHELF_PITCH: Final = math.radians(60)  # the hand towards the shelf, about x
+DUMBBELL_SHELF_YAW: Final = math.radians(90)  # about z: the tilted wrist trails away from the shelf
 MAX_STEP: Final = 0.03  # metres of site motion asked for in one step, at most
 MAX_TURN: Final = 0.05  # radians of hand rotation asked for in one step, at most
 FINGER_REACH: Final = 0.02  # how far the fingertips reach below the grip site
@@ -189,6 +190,8 @@ def task_script(task: Task) -> TaskScript:
         # an upright hand's wrist would hit the shelf's top block: tilt it towards the shelf
         if task.object in ("Box", "Hollowbox"):
             carry_tilt = _turn(0, SHELF_PITCH)
+        elif task.object == "Dumbbell":
+            carry_tilt = _turn(2, DUMBBELL_SHELF_YAW) @ grasp_tilt
         below = _reach_below(shape, grasp, carry_tilt @ grasp_tilt.T)
         carry_z = shelf_floor + 0.015 + below
         finish = (SHELF_POS[0], SHELF_POS[1] - 0.1, carry_z)
