@@ -74,6 +74,8 @@ DAMPING: Final = 0.05  # damped least squares λ
 _DAMPING_6: Final = DAMPING**2 * np.eye(6)
 PLATE_TILT: Final = math.radians(60)  # about x
 DUMBBELL_TILT: Final = math.radians(58)  # about y: the fingers clear the top disc from 54°
+# then about z, the approach turned from +x towards +y: the Panda's wrist reaches the tilt
+DUMBBELL_YAW: Final = math.radians(30)
 SHELF_PITCH: Final = math.radians(60)  # the hand towards the shelf, about x
 DUMBBELL_SHELF_YAW: Final = math.radians(90)  # about z: the tilted wrist trails away from the shelf
 MAX_STEP: Final = 0.03  # metres of site motion asked for in one step, at most
@@ -191,7 +193,7 @@ def task_script(task: Task) -> TaskScript:
         if task.object in ("Box", "Hollowbox"):
             carry_tilt = _turn(0, SHELF_PITCH)
         elif task.object == "Dumbbell":
-            carry_tilt = _turn(2, DUMBBELL_SHELF_YAW) @ grasp_tilt
+            carry_tilt = _turn(2, DUMBBELL_SHELF_YAW) @ _turn(1, -DUMBBELL_TILT)
         below = _reach_below(shape, grasp, carry_tilt @ grasp_tilt.T)
         carry_z = shelf_floor + 0.015 + below
         finish = (SHELF_POS[0], SHELF_POS[1] - 0.1, carry_z)
@@ -285,7 +287,7 @@ GRASPS: Final[dict[str, tuple[tuple[float, float, float], np.ndarray]]] = {
     "Plate": ((0.0, -0.035, 0.025), _turn(0, PLATE_TILT)),
     # the bar between the discs (which are wider than the open fingers), from the robot's side
     # with the hand tilted far enough for the fingers to pass under the top disc
-    "Dumbbell": ((0.0, 0.0, -0.008), _turn(1, -DUMBBELL_TILT)),
+    "Dumbbell": ((0.0, 0.0, -0.008), _turn(2, DUMBBELL_YAW) @ _turn(1, -DUMBBELL_TILT)),
 }
 
 
