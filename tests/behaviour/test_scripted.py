@@ -115,6 +115,16 @@ def test_waypoints_clear_the_fixtures() -> None:
             assert origin_z < TRASHCAN_POS[2] + 0.105 < origin_z + script.grasp[2]
 
 
+def test_dumbbell_enters_the_shelf_wrist_last() -> None:
+    """Carried into the shelf, the tilted hand points at it (+y), so its wrist trails away."""
+    for robot in ("IIWA", "Panda"):
+        script = task_script(Task(robot, "Dumbbell", "None", "Shelf"))
+        approach = script.carry_tilt @ np.array([0.0, 0.0, -1.0])
+        assert approach[1] > 0.8 and abs(approach[0]) < 1e-9
+        # turned about z only: the bar stays upright in the hand
+        assert (script.carry_tilt @ script.grasp_tilt.T)[2] == pytest.approx([0, 0, 1])
+
+
 def test_upright_box_reaches_its_bottom() -> None:
     script = task_script(Task.parse("IIWA_Box_None_PickPlace"))
     assert script.below == pytest.approx(0.03)
@@ -127,6 +137,7 @@ COVERING = [
     "Panda_Box_ObjectDoor_Trashcan",
     "IIWA_Hollowbox_None_PickPlace",
     "IIWA_Dumbbell_None_Trashcan",
+    "Panda_Dumbbell_None_Shelf",
 ]
 
 
