@@ -3,7 +3,8 @@
 The controller is composed from the task's elements (`task_script`):
 - object → grasp (`GRASPS`): Box between the fingers from above; Hollowbox from inside (the
   closed fingers go into the cup and open against its walls); Dumbbell's bar from the robot's
-  side, the hand tilted 58° so the fingers pass under the top disc; Plate: the rim pinched with
+  side, the hand tilted 58° so the fingers pass under the top disc and that approach turned 30°
+  about the vertical (the Panda's wrist reaches the tilt only so); Plate: the rim pinched with
   the hand tilted, which touches but does not lift it (see `GRASPS`: no Plate task is solved);
 - obstacle → route: over ObjectWall and ObjectDoor (the door's posts have no lintel) at a
   clearance height while the hand is on the robot's side of them; around the GoalWall's free
@@ -11,7 +12,9 @@ The controller is composed from the task's elements (`task_script`):
 - objective → finish: PickPlace lowers the object into table 2 and holds it there; Trashcan
   opens over the can (the Hollowbox, which does not come off the fingers, is lowered into it);
   Shelf carries the object at the opening's height, the hand tilted 60° towards the shelf so
-  its wrist passes under the top block; Push carries it 1 cm over the table to the marker.
+  its wrist passes under the top block (the Dumbbell, held from the side, turns its tilted hand
+  about the vertical until it points into the shelf, the wrist trailing away from the block);
+  Push carries it 1 cm over the table to the marker.
 
 It keeps no state between steps: the phase (reach, close, carry, finish) is decided from the
 observation alone, so an env that the pool resets in the same step needs nothing reset here,
