@@ -87,6 +87,7 @@ FINGER_REACH: Final = 0.02  # how far the fingertips reach below the grip site
 ALIGNED: Final = math.radians(10)  # the hand's tilt error under which it may take the object
 HOVER: Final = 0.06  # height above the grasp point from which the gripper descends
 CLEARANCE: Final = 0.03  # margin over walls, rims and fixtures
+LIFTED_OVER: Final = ("PickPlace", "Trashcan")  # the objectives whose route may pass over a wall
 
 
 class ScriptedError(UserError):
@@ -210,7 +211,10 @@ def task_script(task: Task) -> TaskScript:
         cx, cy, cz = TRASHCAN_POS
         finish = (cx, cy, cz + 0.09)
     detour = None
-    if task.obstacle == "GoalWall":
+    if task.obstacle == "GoalWall" and task.object == "Dumbbell" and objective in LIFTED_OVER:
+        # over the wall: around its end, the wrist trailing the side-held bar meets the wall
+        carry_z = max(carry_z, _wall_extent("GoalWall")[2] + CLEARANCE + below)
+    elif task.obstacle == "GoalWall":
         # low (Push, Shelf), the arm passes the wall's end only with the hand well beyond it
         margin = 0.08 if objective in ("Push", "Shelf") else CLEARANCE
         table_edge = BIN1_POS[0] + BIN1_HALF[0] - 0.015  # inside table 1's rim
@@ -223,7 +227,17 @@ def task_script(task: Task) -> TaskScript:
     if task.obstacle in ("ObjectWall", "ObjectDoor"):
         over_z = _wall_extent(task.obstacle)[2] + CLEARANCE + FINGER_REACH
     return TaskScript(
-        task, grasp, grasp_tilt, take, carry_tilt, below, carry_z, finish, release, detour, over_z
+        task,
+        grasp,
+        grasp_tilt,
+        take,
+        carry_tilt,
+        below,
+        carry_z,
+        finish,
+        release,
+        detour,
+        over_z,
     )
 
 

@@ -97,7 +97,7 @@ def test_observations_of_the_wrong_shape() -> None:
 
 def test_waypoints_clear_the_fixtures() -> None:
     """The composed waypoints keep the held object clear of walls and the can's rim."""
-    wall_end = 0.11  # the GoalWall's free end (composuite.md §1.3)
+    wall_end, wall_top = 0.11, 1.10  # the GoalWall's free end and top (composuite.md §1.3)
     for task in all_tasks():
         script = task_script(task)
         radius = OBJECTS[task.object].horizontal_radius
@@ -105,8 +105,11 @@ def test_waypoints_clear_the_fixtures() -> None:
             assert script.carry_z - script.below > 0.90  # table 2's walls
         if task.objective == "Trashcan":
             assert script.carry_z - script.below > TRASHCAN_POS[2] + 0.16  # the can's rim
-        if task.obstacle == "GoalWall":
-            assert script.wall_detour_x is not None
+        if task.obstacle == "GoalWall" and script.wall_detour_x is None:
+            # lifted over the wall instead of around its end
+            assert task.objective in ("PickPlace", "Trashcan")
+            assert script.carry_z - script.below > wall_top
+        elif task.obstacle == "GoalWall":
             assert script.wall_detour_x - radius > wall_end
             assert script.wall_detour_x + radius < 0.29  # inside table 1's rim
         if task.object == "Hollowbox" and task.objective == "Trashcan":
