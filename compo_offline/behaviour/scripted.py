@@ -8,7 +8,9 @@ The controller is composed from the task's elements (`task_script`):
   the hand tilted, which touches but does not lift it (see `GRASPS`: no Plate task is solved);
 - obstacle → route: over ObjectWall and ObjectDoor (the door's posts have no lintel) at a
   clearance height while the hand is on the robot's side of them; around the GoalWall's free
-  end rather than over it, which Push (lifting ends its episode) and Shelf need;
+  end rather than over it, which Push (lifting ends its episode) and Shelf need, except the
+  Dumbbell for PickPlace and Trashcan: its side grasp trails the wrist ~10 cm, which meets
+  the wall on the way round, so it is lifted over the wall's top;
 - objective → finish: PickPlace lowers the object into table 2 and holds it there; Trashcan
   opens over the can (the Hollowbox, which does not come off the fingers, is lowered into it);
   Shelf carries the object at the opening's height, the hand tilted 60° towards the shelf so
