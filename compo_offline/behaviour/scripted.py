@@ -117,6 +117,7 @@ class TaskScript:
     release: bool
     wall_detour_x: float | None  # GoalWall: pass the wall with the object origin at this x
     over_z: float | None  # ObjectWall, ObjectDoor: the grip site's height for reaching over it
+    over_wall_z: float | None  # GoalWall crossed over: the carry height until the wall is behind
 
     def done(self, obj: np.ndarray) -> bool:
         """Whether the object is where the objective wants it (the env then pays reward 1)."""
@@ -136,18 +137,21 @@ class TaskScript:
         """Where the held object's origin goes next: up, along the route, then to the finish."""
         fx, fy, fz = self.finish
         x, y, z = obj
-        if self.wall_detour_x is not None:
-            wall_y = OBSTACLE_POSES["GoalWall"][0][1]
-            if y < wall_y + OBJECTS[self.task.object].horizontal_radius + CLEARANCE:
-                # the wall's far end first, then along it
-                if x < self.wall_detour_x - 0.015:
-                    return np.array([self.wall_detour_x, y, self.carry_z])
-                fx, fy = self.wall_detour_x, max(fy, wall_y + 0.1)
+        carry_z = self.carry_z
+        wall_y = OBSTACLE_POSES["GoalWall"][0][1]
+        radius = OBJECTS[self.task.object].horizontal_radius
+        if self.over_wall_z is not None and y < wall_y + radius + 2 * CLEARANCE:
+            carry_z = self.over_wall_z  # down to the carry height once over the wall
+        if self.wall_detour_x is not None and y < wall_y + radius + CLEARANCE:
+            # the wall's far end first, then along it
+            if x < self.wall_detour_x - 0.015:
+                return np.array([self.wall_detour_x, y, self.carry_z])
+            fx, fy = self.wall_detour_x, max(fy, wall_y + 0.1)
         far = math.hypot(fx - x, fy - y) > 0.02
         if far:
-            if z < self.carry_z - 0.02 and math.hypot(fx - x, fy - y) > 0.05:
-                return np.array([x, y, self.carry_z])  # lift before moving
-            return np.array([fx, fy, self.carry_z])
+            if z < carry_z - 0.02 and math.hypot(fx - x, fy - y) > 0.05:
+                return np.array([x, y, carry_z])  # lift before moving
+            return np.array([fx, fy, carry_z])
         return np.array([fx, fy, fz])
 
 
@@ -212,10 +216,10 @@ def task_script(task: Task) -> TaskScript:
         # the grip site staying above the can's rim (the env's test for the gripper)
         cx, cy, cz = TRASHCAN_POS
         finish = (cx, cy, cz + 0.09)
-    detour = None
+    detour = over_wall_z = None
     if task.obstacle == "GoalWall" and task.object == "Dumbbell" and objective in LIFTED_OVER:
         # over the wall: around its end, the wrist trailing the side-held bar meets the wall
-        carry_z = max(carry_z, _wall_extent("GoalWall")[2] + CLEARANCE + below)
+        over_wall_z = _wall_extent("GoalWall")[2] + CLEARANCE + below
     elif task.obstacle == "GoalWall":
         # low (Push, Shelf), the arm passes the wall's end only with the hand well beyond it
         margin = 0.08 if objective in ("Push", "Shelf") else CLEARANCE
@@ -240,6 +244,7 @@ def task_script(task: Task) -> TaskScript:
         release,
         detour,
         over_z,
+        over_wall_z,
     )
 
 

@@ -108,7 +108,8 @@ def test_waypoints_clear_the_fixtures() -> None:
         if task.obstacle == "GoalWall" and script.wall_detour_x is None:
             # lifted over the wall instead of around its end
             assert task.objective in ("PickPlace", "Trashcan")
-            assert script.carry_z - script.below > wall_top
+            assert script.over_wall_z is not None
+            assert script.over_wall_z - script.below > wall_top
         elif task.obstacle == "GoalWall":
             assert script.wall_detour_x - radius > wall_end
             assert script.wall_detour_x + radius < 0.29  # inside table 1's rim
