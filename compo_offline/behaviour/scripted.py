@@ -3,15 +3,20 @@
 The controller is composed from the task's elements (`task_script`):
 - object → grasp (`GRASPS`): Box between the fingers from above; Hollowbox from inside (the
   closed fingers go into the cup and open against its walls); Dumbbell's bar from the robot's
-  side, the hand tilted 58° so the fingers pass under the top disc; Plate: the rim pinched with
+  side, the hand tilted 58° so the fingers pass under the top disc and that approach turned 30°
+  about the vertical (the Panda's wrist reaches the tilt only so); Plate: the rim pinched with
   the hand tilted, which touches but does not lift it (see `GRASPS`: no Plate task is solved);
 - obstacle → route: over ObjectWall and ObjectDoor (the door's posts have no lintel) at a
   clearance height while the hand is on the robot's side of them; around the GoalWall's free
-  end rather than over it, which Push (lifting ends its episode) and Shelf need;
+  end rather than over it, which Push (lifting ends its episode) and Shelf need, except the
+  Dumbbell for PickPlace and Trashcan: its side grasp trails the wrist ~10 cm, which meets
+  the wall on the way round, so it is lifted over the wall's top;
 - objective → finish: PickPlace lowers the object into table 2 and holds it there; Trashcan
   opens over the can (the Hollowbox, which does not come off the fingers, is lowered into it);
   Shelf carries the object at the opening's height, the hand tilted 60° towards the shelf so
-  its wrist passes under the top block; Push carries it 1 cm over the table to the marker.
+  its wrist passes under the top block (the Dumbbell, held from the side, turns its tilted hand
+  about the vertical until it points into the shelf, the wrist trailing away from the block);
+  Push carries it 1 cm over the table to the marker.
 
 It keeps no state between steps: the phase (reach, close, carry, finish) is decided from the
 observation alone, so an env that the pool resets in the same step needs nothing reset here,
@@ -74,13 +79,17 @@ DAMPING: Final = 0.05  # damped least squares λ
 _DAMPING_6: Final = DAMPING**2 * np.eye(6)
 PLATE_TILT: Final = math.radians(60)  # about x
 DUMBBELL_TILT: Final = math.radians(58)  # about y: the fingers clear the top disc from 54°
+# then about z, the approach turned from +x towards +y: the Panda's wrist reaches the tilt
+DUMBBELL_YAW: Final = math.radians(30)
 SHELF_PITCH: Final = math.radians(60)  # the hand towards the shelf, about x
+DUMBBELL_SHELF_YAW: Final = math.radians(90)  # about z: the tilted wrist trails away from the shelf
 MAX_STEP: Final = 0.03  # metres of site motion asked for in one step, at most
 MAX_TURN: Final = 0.05  # radians of hand rotation asked for in one step, at most
 FINGER_REACH: Final = 0.02  # how far the fingertips reach below the grip site
 ALIGNED: Final = math.radians(10)  # the hand's tilt error under which it may take the object
 HOVER: Final = 0.06  # height above the grasp point from which the gripper descends
 CLEARANCE: Final = 0.03  # margin over walls, rims and fixtures
+LIFTED_OVER: Final = ("PickPlace", "Trashcan")  # the objectives whose route may pass over a wall
 
 
 class ScriptedError(UserError):
@@ -108,6 +117,7 @@ class TaskScript:
     release: bool
     wall_detour_x: float | None  # GoalWall: pass the wall with the object origin at this x
     over_z: float | None  # ObjectWall, ObjectDoor: the grip site's height for reaching over it
+    over_wall_z: float | None  # GoalWall crossed over: the carry height until the wall is behind
 
     def done(self, obj: np.ndarray) -> bool:
         """Whether the object is where the objective wants it (the env then pays reward 1)."""
@@ -127,18 +137,21 @@ class TaskScript:
         """Where the held object's origin goes next: up, along the route, then to the finish."""
         fx, fy, fz = self.finish
         x, y, z = obj
-        if self.wall_detour_x is not None:
-            wall_y = OBSTACLE_POSES["GoalWall"][0][1]
-            if y < wall_y + OBJECTS[self.task.object].horizontal_radius + CLEARANCE:
-                # the wall's far end first, then along it
-                if x < self.wall_detour_x - 0.015:
-                    return np.array([self.wall_detour_x, y, self.carry_z])
-                fx, fy = self.wall_detour_x, max(fy, wall_y + 0.1)
+        carry_z = self.carry_z
+        wall_y = OBSTACLE_POSES["GoalWall"][0][1]
+        radius = OBJECTS[self.task.object].horizontal_radius
+        if self.over_wall_z is not None and y < wall_y + radius + 2 * CLEARANCE:
+            carry_z = self.over_wall_z  # down to the carry height once over the wall
+        if self.wall_detour_x is not None and y < wall_y + radius + CLEARANCE:
+            # the wall's far end first, then along it
+            if x < self.wall_detour_x - 0.015:
+                return np.array([self.wall_detour_x, y, self.carry_z])
+            fx, fy = self.wall_detour_x, max(fy, wall_y + 0.1)
         far = math.hypot(fx - x, fy - y) > 0.02
         if far:
-            if z < self.carry_z - 0.02 and math.hypot(fx - x, fy - y) > 0.05:
-                return np.array([x, y, self.carry_z])  # lift before moving
-            return np.array([fx, fy, self.carry_z])
+            if z < carry_z - 0.02 and math.hypot(fx - x, fy - y) > 0.05:
+                return np.array([x, y, carry_z])  # lift before moving
+            return np.array([fx, fy, carry_z])
         return np.array([fx, fy, fz])
 
 
@@ -189,6 +202,8 @@ def task_script(task: Task) -> TaskScript:
         # an upright hand's wrist would hit the shelf's top block: tilt it towards the shelf
         if task.object in ("Box", "Hollowbox"):
             carry_tilt = _turn(0, SHELF_PITCH)
+        elif task.object == "Dumbbell":
+            carry_tilt = _turn(2, DUMBBELL_SHELF_YAW) @ _turn(1, -DUMBBELL_TILT)
         below = _reach_below(shape, grasp, carry_tilt @ grasp_tilt.T)
         carry_z = shelf_floor + 0.015 + below
         finish = (SHELF_POS[0], SHELF_POS[1] - 0.1, carry_z)
@@ -201,8 +216,11 @@ def task_script(task: Task) -> TaskScript:
         # the grip site staying above the can's rim (the env's test for the gripper)
         cx, cy, cz = TRASHCAN_POS
         finish = (cx, cy, cz + 0.09)
-    detour = None
-    if task.obstacle == "GoalWall":
+    detour = over_wall_z = None
+    if task.obstacle == "GoalWall" and task.object == "Dumbbell" and objective in LIFTED_OVER:
+        # over the wall: around its end, the wrist trailing the side-held bar meets the wall
+        over_wall_z = _wall_extent("GoalWall")[2] + CLEARANCE + below
+    elif task.obstacle == "GoalWall":
         # low (Push, Shelf), the arm passes the wall's end only with the hand well beyond it
         margin = 0.08 if objective in ("Push", "Shelf") else CLEARANCE
         table_edge = BIN1_POS[0] + BIN1_HALF[0] - 0.015  # inside table 1's rim
@@ -215,7 +233,18 @@ def task_script(task: Task) -> TaskScript:
     if task.obstacle in ("ObjectWall", "ObjectDoor"):
         over_z = _wall_extent(task.obstacle)[2] + CLEARANCE + FINGER_REACH
     return TaskScript(
-        task, grasp, grasp_tilt, take, carry_tilt, below, carry_z, finish, release, detour, over_z
+        task,
+        grasp,
+        grasp_tilt,
+        take,
+        carry_tilt,
+        below,
+        carry_z,
+        finish,
+        release,
+        detour,
+        over_z,
+        over_wall_z,
     )
 
 
@@ -282,7 +311,7 @@ GRASPS: Final[dict[str, tuple[tuple[float, float, float], np.ndarray]]] = {
     "Plate": ((0.0, -0.035, 0.025), _turn(0, PLATE_TILT)),
     # the bar between the discs (which are wider than the open fingers), from the robot's side
     # with the hand tilted far enough for the fingers to pass under the top disc
-    "Dumbbell": ((0.0, 0.0, -0.008), _turn(1, -DUMBBELL_TILT)),
+    "Dumbbell": ((0.0, 0.0, -0.008), _turn(2, DUMBBELL_YAW) @ _turn(1, -DUMBBELL_TILT)),
 }
 
 

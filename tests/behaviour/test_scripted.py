@@ -97,7 +97,7 @@ def test_observations_of_the_wrong_shape() -> None:
 
 def test_waypoints_clear_the_fixtures() -> None:
     """The composed waypoints keep the held object clear of walls and the can's rim."""
-    wall_end = 0.11  # the GoalWall's free end (composuite.md §1.3)
+    wall_end, wall_top = 0.11, 1.10  # the GoalWall's free end and top (composuite.md §1.3)
     for task in all_tasks():
         script = task_script(task)
         radius = OBJECTS[task.object].horizontal_radius
@@ -105,14 +105,28 @@ def test_waypoints_clear_the_fixtures() -> None:
             assert script.carry_z - script.below > 0.90  # table 2's walls
         if task.objective == "Trashcan":
             assert script.carry_z - script.below > TRASHCAN_POS[2] + 0.16  # the can's rim
-        if task.obstacle == "GoalWall":
-            assert script.wall_detour_x is not None
+        if task.obstacle == "GoalWall" and script.wall_detour_x is None:
+            # lifted over the wall instead of around its end
+            assert task.objective in ("PickPlace", "Trashcan")
+            assert script.over_wall_z is not None
+            assert script.over_wall_z - script.below > wall_top
+        elif task.obstacle == "GoalWall":
             assert script.wall_detour_x - radius > wall_end
             assert script.wall_detour_x + radius < 0.29  # inside table 1's rim
         if task.object == "Hollowbox" and task.objective == "Trashcan":
             # lowered into the can, the grip site above the can's top (outside the env's test)
             origin_z = script.finish[2]
             assert origin_z < TRASHCAN_POS[2] + 0.105 < origin_z + script.grasp[2]
+
+
+def test_dumbbell_enters_the_shelf_wrist_last() -> None:
+    """Carried into the shelf, the tilted hand points at it (+y), so its wrist trails away."""
+    for robot in ("IIWA", "Panda"):
+        script = task_script(Task(robot, "Dumbbell", "None", "Shelf"))
+        approach = script.carry_tilt @ np.array([0.0, 0.0, -1.0])
+        assert approach[1] > 0.8 and abs(approach[0]) < 1e-9
+        # turned about z only: the bar stays upright in the hand
+        assert (script.carry_tilt @ script.grasp_tilt.T)[2] == pytest.approx([0, 0, 1])
 
 
 def test_upright_box_reaches_its_bottom() -> None:
@@ -127,6 +141,7 @@ COVERING = [
     "Panda_Box_ObjectDoor_Trashcan",
     "IIWA_Hollowbox_None_PickPlace",
     "IIWA_Dumbbell_None_Trashcan",
+    "Panda_Dumbbell_None_Shelf",
 ]
 
 
