@@ -164,18 +164,17 @@ def collect_snapshot_task(
     """Roll out a PPO snapshot's stochastic policy on `task` for the budget and write the rows."""
     import torch
 
-    from compo_offline.behaviour.ppo import sample_actions
     from compo_offline.behaviour.ppo_run import load_snapshot
 
     torch.set_num_threads(1)  # one observation per step: threads only add overhead
-    actor, log_std = load_snapshot(snapshot.path)
+    policy_head = load_snapshot(snapshot.path)
     generator = torch.Generator().manual_seed(seed)
 
     def drive(env: Any, recorder: Recorder) -> None:
         obs, _ = env.reset(seed=seed)
         for _ in range(int(cfg.transitions_per_task)):
             with torch.no_grad():
-                sample, _ = sample_actions(actor, log_std, torch.from_numpy(obs[None]), generator)
+                sample, _ = policy_head.sample(torch.from_numpy(obs[None]), generator)
             action = np.clip(sample[0].numpy(), -1.0, 1.0)
             next_obs, reward, terminated, truncated, info = env.step(action)
             recorder.record(obs, action, float(reward), terminated, truncated, info)

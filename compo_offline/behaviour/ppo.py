@@ -37,6 +37,7 @@ from compo_offline.behaviour.recording import Recorder, step_info
 from compo_offline.config import PPOConfig
 from compo_offline.envs.vector import VectorEnv, single_torch_thread
 from compo_offline.networks import build_network
+from compo_offline.networks.heads import FixedStdGaussian
 from compo_offline.tasks import HORIZON
 
 # --- loss functions --------------------------------------------------------------------------
@@ -101,14 +102,6 @@ def value_losses(
     return task_means((values - returns) ** 2, task, num_tasks)
 
 
-def gaussian_log_prob(
-    mean: torch.Tensor, log_std: torch.Tensor, action: torch.Tensor
-) -> torch.Tensor:
-    """Log-density of `action` under the diagonal Gaussian N(mean, exp(log_std)²), summed."""
-    z = (action - mean) * torch.exp(-log_std)
-    return (-0.5 * z**2 - log_std - 0.5 * np.log(2 * np.pi)).sum(-1)
-
-
 # --- agent -----------------------------------------------------------------------------------
 
 
@@ -158,15 +151,6 @@ def fixed_log_std(cfg: PPOConfig | DictConfig, action_dim: int) -> torch.Tensor:
     return log_std
 
 
-def sample_actions(
-    actor: nn.Module, log_std: torch.Tensor, obs: torch.Tensor, generator: torch.Generator
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Gaussian samples around the actor's mean (noise drawn on the CPU) and its mean."""
-    mean = actor(obs)
-    noise = torch.randn(mean.shape, generator=generator).to(mean.device)
-    return mean + torch.exp(log_std) * noise, mean
-
-
 class MultiTaskPPO:
     """One tanh-bounded Gaussian actor with a fixed log-std and one critic for all tasks."""
 
@@ -186,8 +170,8 @@ class MultiTaskPPO:
             torch.manual_seed(seed)
             self.actor = build_actor(cfg, network_cfg, obs_dim, action_dim).to(self.device)
             self.critic: nn.Module = build_network(net_cfg, 1, obs_dim=obs_dim).to(self.device)
-        # A plain tensor, not a parameter: the std is fixed.
-        self.log_std = fixed_log_std(cfg, action_dim).to(self.device)
+        # The head holds the std as a buffer, not a parameter: it is fixed.
+        self.policy = FixedStdGaussian(self.actor, fixed_log_std(cfg, action_dim)).to(self.device)
         self.pi_optimizer = torch.optim.Adam(self.actor.parameters(), lr=cfg.pi_lr)
         self.v_optimizer = torch.optim.Adam(self.critic.parameters(), lr=cfg.vf_lr)
 
@@ -207,8 +191,8 @@ class MultiTaskPPO:
     ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32], npt.NDArray[np.float32]]:
         """Actions mean + std · noise (unclipped), their log-probabilities and V(obs)."""
         mean = batch(self.actor)
-        action = mean + torch.exp(self.log_std) * torch.as_tensor(noise, device=self.device)
-        log_prob = gaussian_log_prob(mean, self.log_std, action)
+        action = mean + self.policy.log_std.exp() * torch.as_tensor(noise, device=self.device)
+        log_prob = self.policy.log_prob(mean, action)
         value = batch(self.critic).squeeze(-1)
         return action.cpu().numpy(), log_prob.cpu().numpy(), value.cpu().numpy()
 
@@ -222,7 +206,7 @@ class MultiTaskPPO:
         """The policy's mean for a batch, or a sample (global RNG), clipped to [-1, 1]."""
         mean = self.batch(obs)(self.actor)
         if not deterministic:
-            mean = mean + torch.exp(self.log_std) * torch.randn_like(mean)
+            mean = mean + self.policy.log_std.exp() * torch.randn_like(mean)
         return np.clip(mean.cpu().numpy(), -1.0, 1.0)
 
     def update(self, buffer: PPOBuffer, ranks: Ranks | None = None) -> dict[str, float]:
@@ -243,7 +227,7 @@ class MultiTaskPPO:
         pi_stats: list[torch.Tensor] = []
         pi_iters = 0
         for i in range(cfg.train_pi_iters + 1):
-            log_probs = gaussian_log_prob(batch(self.actor), self.log_std, b.actions)
+            log_probs = self.policy.log_prob(batch(self.actor), b.actions)
             loss, kl, clip_frac = ppo_clip_losses(
                 log_probs, b.log_probs, adv, b.task, b.num_tasks, cfg.clip_ratio
             )
@@ -287,7 +271,7 @@ class MultiTaskPPO:
             "critic": self.critic.state_dict(),
             "pi_optimizer": self.pi_optimizer.state_dict(),
             "v_optimizer": self.v_optimizer.state_dict(),
-            "log_std": self.log_std.cpu().tolist(),
+            "log_std": self.policy.log_std.cpu().tolist(),
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -296,7 +280,7 @@ class MultiTaskPPO:
         self.critic.load_state_dict(state["critic"])
         self.pi_optimizer.load_state_dict(state["pi_optimizer"])
         self.v_optimizer.load_state_dict(state["v_optimizer"])
-        self.log_std = torch.tensor(state["log_std"], dtype=torch.float32, device=self.device)
+        self.policy.log_std.copy_(torch.tensor(state["log_std"], dtype=torch.float32))
 
 
 # --- the training loop -----------------------------------------------------------------------

@@ -39,7 +39,6 @@ from typing import Any, Final
 import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
-from torch import nn
 
 from compo_offline.behaviour.distributed import Ranks, ranks_of_launch
 from compo_offline.behaviour.ppo import (
@@ -56,6 +55,7 @@ from compo_offline.data import DatasetWriter
 from compo_offline.data.layout import task_dir
 from compo_offline.errors import UserError
 from compo_offline.io import FolderLock, atomic_write_text
+from compo_offline.networks.heads import FixedStdGaussian
 from compo_offline.runs import ppo_run_dir, resolve_device
 from compo_offline.tasks import ACTION_DIM, OBS_DIM, Task, task_set_label
 from compo_offline.threads import use_threads
@@ -91,8 +91,8 @@ class Snapshot:
     threshold_reached: bool | None  # None: a snapshot file given directly, success not measured
 
 
-def load_snapshot(path: Path, device: torch.device | str = "cpu") -> tuple[nn.Module, torch.Tensor]:
-    """The actor and fixed log-std saved in a snapshot file."""
+def load_snapshot(path: Path, device: torch.device | str = "cpu") -> FixedStdGaussian:
+    """The policy saved in a snapshot file: its actor under the run's fixed log-std."""
     try:
         state = torch.load(path, map_location=device, weights_only=True)
     except (RuntimeError, EOFError, pickle.UnpicklingError) as err:
@@ -106,7 +106,7 @@ def load_snapshot(path: Path, device: torch.device | str = "cpu") -> tuple[nn.Mo
     actor = build_actor(cfg, cfg.network, OBS_DIM, ACTION_DIM).to(device)
     actor.load_state_dict(state["actor"])
     actor.eval()
-    return actor, fixed_log_std(cfg, ACTION_DIM).to(device)
+    return FixedStdGaussian(actor, fixed_log_std(cfg, ACTION_DIM)).to(device)
 
 
 def choose_snapshot(run: Path, task: Task, target: str) -> Snapshot:

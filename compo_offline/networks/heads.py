@@ -121,7 +121,9 @@ class FixedStdGaussian(nn.Module):
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """An action μ(s) + σ·ε and the mean μ(s) it was drawn around."""
         mean = self(observations)
-        noise = torch.randn(mean.shape, generator=generator, device=mean.device)
+        # drawn where the generator lives (a CPU generator for a CUDA policy), then moved
+        where = generator.device if generator is not None else mean.device
+        noise = torch.randn(mean.shape, generator=generator, device=where).to(mean.device)
         return mean + self.log_std.exp() * noise, mean
 
     def log_prob(self, mean: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:

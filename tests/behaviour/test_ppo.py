@@ -16,7 +16,6 @@ from compo_offline.behaviour.ppo import (
     PPOBuffer,
     exploration_noise,
     gae,
-    gaussian_log_prob,
     ppo_clip_losses,
     task_means,
     train_epochs,
@@ -71,7 +70,7 @@ def toy_buffer(agent: MultiTaskPPO, n: int = 40, seed: int = 1) -> PPOBuffer:
     g = torch.Generator().manual_seed(seed)
     obs, actions = torch.randn(n, TOY_OBS, generator=g), torch.randn(n, TOY_ACT, generator=g)
     with torch.no_grad():
-        log_probs = gaussian_log_prob(agent.actor(obs), agent.log_std, actions)
+        log_probs = agent.policy.log_prob(agent.actor(obs), actions)
     return PPOBuffer(
         observations=obs,
         actions=actions,
@@ -174,12 +173,12 @@ def test_fixed_log_std_has_no_gradient_and_the_gripper_is_minus_half() -> None:
     behaviour = compose("collect").behaviour
     net = MLPNetworkConfig(hidden_sizes=[8])
     agent = MultiTaskPPO(behaviour, net, TOY_OBS, ACTION_DIM, "cpu", seed=0)
-    assert agent.log_std.tolist() == [behaviour.log_std_init] * 7 + [-0.5]
-    assert not agent.log_std.requires_grad
-    assert all(p is not agent.log_std for p in agent.actor.parameters())
+    assert agent.policy.log_std.tolist() == [behaviour.log_std_init] * 7 + [-0.5]
+    assert not agent.policy.log_std.requires_grad
+    assert all(p is not agent.policy.log_std for p in agent.actor.parameters())
     mean = agent.actor(torch.randn(4, TOY_OBS))
-    gaussian_log_prob(mean, agent.log_std, torch.zeros(4, ACTION_DIM)).sum().backward()
-    assert agent.log_std.grad is None
+    agent.policy.log_prob(mean, torch.zeros(4, ACTION_DIM)).sum().backward()
+    assert agent.policy.log_std.grad is None
 
 
 def test_save_load_gives_the_same_actions_and_updates() -> None:
