@@ -1,10 +1,10 @@
 """`compo demo`: the whole pipeline, small, in a few minutes on 2 cores.
 
 Split lists → noisy scripted-expert episodes (or `demo.dataset=warmstart`: per-task SAC) on the
-demo's training tasks → BC, IQL and CP-BC trained → each evaluated online on its training and
-zero-shot tasks → the report table. With the scripted data the agents learn: the table shows
-train success. Everything goes below `demo.out`; running it again reuses what is already there
-(finished collections, runs and evaluations are skipped by each stage itself).
+demo's training tasks → BC and CP-BC trained (`demo.algos`) → each evaluated online on its
+training and zero-shot tasks → the report table. With the scripted data the agents learn: the
+table shows train success. Everything goes below `demo.out`; running it again reuses what is
+already there (finished collections, runs and evaluations are skipped by each stage itself).
 """
 
 from __future__ import annotations
