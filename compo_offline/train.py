@@ -273,6 +273,17 @@ def _check_batch_memory(batch_size: int, opts: Any) -> None:
         )
 
 
+def update_step(agent: Any, batches: Any, autocast: Any = None) -> dict[str, float]:
+    """One step as `compo train` runs it: a batch from `batches` (a `TensorSampler`), then the
+    update, inside `autocast` when given; every compositional network of the update routes the
+    batch's tasks once."""
+    from compo_offline.networks.compositional import shared_routing
+
+    batch = TensorBatch(**batches.sample())
+    with autocast or nullcontext(), shared_routing(batch.observations, batch.next_observations):
+        return agent.update(batch)
+
+
 def run_train(cfg: Any, *, resume: bool = False, progress: bool = True) -> TrainResult:
     """Train the configured agent; see the module docstring for what the run directory holds."""
     from compo_offline.data import find_task_file
@@ -312,7 +323,6 @@ def _train(
     from tqdm import tqdm
 
     from compo_offline.data import Sampler, TensorSampler, load_tasks
-    from compo_offline.networks.compositional import shared_routing
 
     opts = cfg.train
     resume = resume and (directory / CHECKPOINT).exists()  # killed before its first: start over
@@ -350,10 +360,7 @@ def _train(
     with _stop_between_updates() as stop:
         try:
             while step < opts.steps:
-                batch = TensorBatch(**batches.sample())
-                # every compositional network of the update routes the batch's tasks once
-                with autocast, shared_routing(batch.observations, batch.next_observations):
-                    losses = agent.update(batch)
+                losses = update_step(agent, batches, autocast)
                 bad = {k: v for k, v in losses.items() if not math.isfinite(v)}
                 if bad:
                     raise TrainingError(

@@ -1,8 +1,9 @@
 """Steps/s with one torch thread per usable CPU against one thread, idle and beside a busy core.
 
-What: the full step `compo train` runs (`Sampler.sample()` + `_to_tensors` + `agent.update`, the
-data and agents of `scripts/bench_train.py`) of BC and IQL at batch 8,192, and the SAC update
-of `compo collect --dataset warmstart` (a batch of 100 from its replay buffer), timed with
+What: the full step `compo train` runs (`train.update_step`: a `TensorSampler` batch, then
+`agent.update`; the data and agents of `scripts/bench_train.py`) of BC and IQL at batch 8,192,
+and the SAC update of `compo collect --dataset warmstart` (a batch of 100 from its replay
+buffer), timed with
 
 - one thread (the anchor of every ratio): `threads=1`; SAC's default;
 - per CPU: `threads=null` for train and the PPO update, i.e. `compo_offline.threads`: one thread
@@ -85,9 +86,9 @@ def offline_step(spec: dict[str, Any], bench_train: Any) -> Callable[[], object]
 
     from compo_offline.algos import build_algorithm
     from compo_offline.config import compose
-    from compo_offline.data import Sampler
+    from compo_offline.data import Sampler, TensorSampler
     from compo_offline.tasks import ACTION_DIM, OBS_DIM, observation_layout
-    from compo_offline.train import _to_tensors
+    from compo_offline.train import update_step
 
     layout = observation_layout(True)
     tasks = bench_train.balanced_tasks(spec["tasks"], spec["seed"])
@@ -99,8 +100,8 @@ def offline_step(spec: dict[str, Any], bench_train: Any) -> Callable[[], object]
     cpu = torch.device("cpu")
     cfg = compose("train", [f"algo={spec['algo']}"])
     agent = build_algorithm(cfg, OBS_DIM, ACTION_DIM, cpu)
-    sampler = Sampler(replay, batch_size=spec["batch"], seed=spec["seed"], reuse=True)
-    return lambda: agent.update(_to_tensors(sampler.sample(), cpu))
+    batches = TensorSampler(Sampler(replay, batch_size=spec["batch"], seed=spec["seed"]), cpu)
+    return lambda: update_step(agent, batches)
 
 
 def sac_step(spec: dict[str, Any]) -> Callable[[], object]:

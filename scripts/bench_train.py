@@ -1,7 +1,7 @@
 """Full training steps per second of BC, IQL, CP-BC and CP-IQL, beside d3rlpy 2.8.1 BC and IQL.
 
 What: a step is what `compo train` does per update: `Sampler.sample()` from an in-memory
-`Replay`, `_to_tensors`, `agent.update`. Each algorithm is timed with one torch thread at
+`Replay`, `TensorSampler`, `train.update_step`. Each algorithm is timed with one torch thread at
 batch 1024, 8192 and 57344 (= 224 tasks × 256), in float32 and under
 `torch.autocast("cpu", dtype=torch.bfloat16)`. Measured in the same run, beside it:
 
@@ -568,12 +568,11 @@ def module_counts(batch: Any) -> dict[str, list[int]]:
 
 def check_reference(cfg: Any, replay: Any, seed: int) -> float:
     """Largest relative difference between the fast and masked-loop agents' first-step losses."""
-    from compo_offline.algos import build_algorithm
-    from compo_offline.data import Sampler
-    from compo_offline.train import _to_tensors
+    from compo_offline.algos import TensorBatch, build_algorithm
+    from compo_offline.data import Sampler, TensorSampler
 
     cpu = torch.device("cpu")
-    batch = _to_tensors(Sampler(replay, batch_size=1024, seed=seed).sample(), cpu)
+    batch = TensorBatch(**TensorSampler(Sampler(replay, batch_size=1024, seed=seed), cpu).sample())
     torch.manual_seed(seed)
     fast = build_algorithm(cfg, OBS_DIM, ACTION_DIM, cpu).update(batch)
     torch.manual_seed(seed)
@@ -589,8 +588,8 @@ def measure_ours(
     """Full steps of one algorithm at one batch size: fp32, bf16, masked reference, floors."""
     from compo_offline.algos import build_algorithm
     from compo_offline.config import compose
-    from compo_offline.data import Sampler
-    from compo_offline.train import _to_tensors
+    from compo_offline.data import Sampler, TensorSampler
+    from compo_offline.train import update_step
 
     cfg = compose("train", [f"algo={algo}"])
     device = torch.device(args.device)
@@ -601,18 +600,17 @@ def measure_ours(
         torch.manual_seed(args.seed)
         with masked_reference() if case == "masked" else nullcontext():
             agent = build_algorithm(cfg, OBS_DIM, ACTION_DIM, device)
-        sampler = Sampler(replay, batch_size=batch, seed=args.seed, reuse=True)
+        sampler = TensorSampler(Sampler(replay, batch_size=batch, seed=args.seed), device)
         autocast = torch.autocast(device.type, dtype=torch.bfloat16, enabled=case == "bf16")
 
         def step(agent: Any = agent, sampler: Any = sampler, autocast: Any = autocast) -> None:
-            with autocast:
-                agent.update(_to_tensors(sampler.sample(), device))
+            update_step(agent, sampler, autocast)
 
         out[case] = measure(step, timing)
         rate = out[case]["steps_per_s"]  # type: ignore[index]
         print(f"# ours {algo} {batch} {case}: {rate:.3g} steps/s", file=sys.stderr, flush=True)
         if case == "fp32" and algo in FLOOR_ALGOS:
-            counts = module_counts(sampler.sample())
+            counts = module_counts(sampler.sampler.sample())
             mms = update_mms(agent, counts, batch)
         del agent, sampler
     if algo not in FLOOR_ALGOS:
@@ -703,7 +701,7 @@ def report(
     )
     for algo, diff in info["reference_check"].items():
         print(f"# masked reference {algo}: first-step losses within {diff:.1e} (relative) of ours")
-    print("# full step = sample + _to_tensors + update (d3rlpy: sample_transition_batch + update);")
+    print("# full step = train.update_step, sample + update (d3rlpy: its sample + update);")
     print("# median steps/s; floor fraction = bare torch.mm time of the update's matmuls / step")
     print()
     print(
