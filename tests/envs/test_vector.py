@@ -338,6 +338,16 @@ def test_silent_worker_times_out() -> None:
     assert_stopped(vec, pids)
 
 
+@pytest.fixture
+def python_ctrl_c() -> Iterator[None]:
+    """Python's own SIGINT handler, also when the suite was started with SIGINT ignored (a
+    background job of a non-interactive shell, `make test &`, inherits it ignored)."""
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, previous)
+
+
+@pytest.mark.usefixtures("python_ctrl_c")
 def test_ctrl_c_during_step_stops_the_workers() -> None:
     vec = VectorEnv(
         TASKS[:2], num_workers=2, env_fn=FakeEnv, env_kwargs={"fault": (TASKS[0], "sigint", 2)}
