@@ -46,6 +46,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from bench_data import memory  # this folder is first on sys.path when a script runs
 
 DATASET = "expert"
 HORIZON = 500
@@ -145,17 +146,6 @@ def generate(root: Path, tasks: list[str], rows: int, keep_free: int) -> None:
 
 
 # --- measuring: each case in a fresh process ---------------------------------------------------
-
-
-def memory() -> dict[str, int]:
-    """Resident memory of this process now and at its peak, in bytes (Linux /proc)."""
-    fields = {}
-    with open("/proc/self/status", encoding="ascii") as f:
-        for line in f:
-            key, _, value = line.partition(":")
-            if key in ("VmRSS", "VmHWM", "RssAnon", "RssFile"):
-                fields[key] = int(value.split()[0]) * 1024
-    return fields
 
 
 def counters() -> dict[str, float]:
