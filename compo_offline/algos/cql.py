@@ -13,7 +13,6 @@ default (α stays initial_alpha). Targets Q̄ follow Q by Polyak averaging.
 
 from __future__ import annotations
 
-import copy
 import math
 from dataclasses import dataclass, field
 from typing import Any
@@ -32,7 +31,7 @@ from compo_offline.algos.base import (
     twin_critic_loss,
 )
 from compo_offline.networks import build_network
-from compo_offline.networks.ensemble import build_critics
+from compo_offline.networks.ensemble import critics_and_targets
 from compo_offline.networks.heads import TanhGaussian, squashed_log_prob
 
 
@@ -114,10 +113,9 @@ class CQL(AgentBase):
         self.action_dim = action_dim
         body = build_network(network_cfg, 2 * action_dim, obs_dim=obs_dim)
         self.policy = TanhGaussian(body, action_dim).to(device)
-        self.critics = build_critics(
-            network_cfg, cfg.n_critics, obs_dim=obs_dim, action_dim=action_dim
-        ).to(device)
-        self.target_critics = copy.deepcopy(self.critics).requires_grad_(False)
+        self.critics, self.target_critics = critics_and_targets(
+            network_cfg, cfg.n_critics, obs_dim=obs_dim, action_dim=action_dim, device=device
+        )
         self.log_temp = LogScalar(cfg.initial_temperature).to(device)
         self.log_alpha = LogScalar(cfg.initial_alpha).to(device)
         self.actor_optimizer = adam(self.policy.parameters(), cfg.actor_learning_rate, cfg)

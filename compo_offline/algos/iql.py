@@ -9,7 +9,6 @@ Deterministic action: tanh(μ(s)).
 
 from __future__ import annotations
 
-import copy
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -25,7 +24,7 @@ from compo_offline.algos.base import (
     twin_critic_loss,
 )
 from compo_offline.networks import build_network
-from compo_offline.networks.ensemble import build_critics
+from compo_offline.networks.ensemble import critics_and_targets
 from compo_offline.networks.heads import StateIndependentGaussian
 
 
@@ -84,10 +83,9 @@ class IQL(AgentBase):
         self.policy = StateIndependentGaussian(mean, action_dim, LOG_STD_MIN, LOG_STD_MAX).to(
             device
         )
-        self.critics = build_critics(
-            network_cfg, cfg.n_critics, obs_dim=obs_dim, action_dim=action_dim
-        ).to(device)
-        self.target_critics = copy.deepcopy(self.critics).requires_grad_(False)
+        self.critics, self.target_critics = critics_and_targets(
+            network_cfg, cfg.n_critics, obs_dim=obs_dim, action_dim=action_dim, device=device
+        )
         self.value = build_network(network_cfg, 1, obs_dim=obs_dim).to(device)
         self.actor_optimizer = adam(self.policy.parameters(), cfg.actor_learning_rate, cfg)
         critic_params = [*self.critics.parameters(), *self.value.parameters()]

@@ -26,7 +26,7 @@ from compo_offline.algos.base import (
     register,
     twin_critic_loss,
 )
-from compo_offline.networks.ensemble import build_critics
+from compo_offline.networks.ensemble import critics_and_targets
 from compo_offline.networks.heads import deterministic_tanh
 
 
@@ -86,10 +86,9 @@ class TD3BC(AgentBase):
         self.device = device
         self.policy = deterministic_tanh(network_cfg, action_dim, obs_dim=obs_dim).to(device)
         self.target_policy = copy.deepcopy(self.policy).requires_grad_(False)
-        self.critics = build_critics(
-            network_cfg, cfg.n_critics, obs_dim=obs_dim, action_dim=action_dim
-        ).to(device)
-        self.target_critics = copy.deepcopy(self.critics).requires_grad_(False)
+        self.critics, self.target_critics = critics_and_targets(
+            network_cfg, cfg.n_critics, obs_dim=obs_dim, action_dim=action_dim, device=device
+        )
         self.actor_optimizer = adam(self.policy.parameters(), cfg.actor_learning_rate, cfg)
         self.critic_optimizer = adam(self.critics.parameters(), cfg.critic_learning_rate, cfg)
         self.updates = 0  # updates done; the actor learns when this is a multiple of the delay

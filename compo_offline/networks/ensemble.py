@@ -8,6 +8,7 @@ The state-dict keys are those of an `nn.ModuleList` of the critics (`0.…`, `1.
 
 from __future__ import annotations
 
+import copy
 from typing import Any
 
 import torch
@@ -39,3 +40,11 @@ def build_critics(cfg: Any, n: int, *, obs_dim: int, action_dim: int = 0) -> Cri
     return CriticList(
         build_network(cfg, 1, obs_dim=obs_dim, action_dim=action_dim) for _ in range(n)
     )
+
+
+def critics_and_targets(
+    cfg: Any, n: int, *, obs_dim: int, action_dim: int, device: torch.device
+) -> tuple[CriticList, CriticList]:
+    """`build_critics` on `device`, and a frozen copy of them: the soft-updated targets."""
+    critics = build_critics(cfg, n, obs_dim=obs_dim, action_dim=action_dim).to(device)
+    return critics, copy.deepcopy(critics).requires_grad_(False)
