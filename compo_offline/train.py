@@ -38,6 +38,7 @@ from compo_offline.algos import TensorBatch, build_algorithm
 from compo_offline.config import differences, to_yaml
 from compo_offline.errors import UserError
 from compo_offline.io import FolderLock, atomic_write_text, write_errors_reported
+from compo_offline.networks.compositional import shared_routing
 from compo_offline.runs import (
     CHECKPOINT,
     CONFIG,
@@ -277,8 +278,6 @@ def update_step(agent: Any, batches: Any, autocast: Any = None) -> dict[str, flo
     """One step as `compo train` runs it: a batch from `batches` (a `TensorSampler`), then the
     update, inside `autocast` when given; every compositional network of the update routes the
     batch's tasks once."""
-    from compo_offline.networks.compositional import shared_routing
-
     batch = TensorBatch(**batches.sample())
     with autocast or nullcontext(), shared_routing(batch.observations, batch.next_observations):
         return agent.update(batch)
