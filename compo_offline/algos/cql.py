@@ -52,26 +52,34 @@ class CQLConfig:
     alpha_threshold: float = 10.0  # t, subtracted from the conservative gap
     conservative_weight: float = 5.0  # w
     n_action_samples: int = 10  # N actions per state for each of the three sets
+    # rows (states × 3N) per chunk of the conservative term's forward and backward; 0: the whole
+    # batch at once (best on a GPU). Chunks keep its activations in cache: same gradient.
+    conservative_chunk_rows: int = 4096
     steps: int = 300_000  # gradient updates
 
 
 ALPHA_MAX = 1e6  # d3rlpy clips α = exp(log α) to [0, 1e6]
 
 
-def conservative_loss(
-    sampled_q: torch.Tensor,
-    log_probs: torch.Tensor,
-    data_q: torch.Tensor,
-    weight: float,
-    threshold: float,
-) -> torch.Tensor:
-    """w·(E_s[logsumexp_j(Q_ij − log p_j)] − E[Q_i(s, a)] − t) per critic: (n_critics,).
+def sampled_logsumexp(sampled_q: torch.Tensor, log_probs: torch.Tensor) -> torch.Tensor:
+    """Σ_s logsumexp_j(Q_ij(s, a_j) − log p_j) per critic: (n_critics,).
 
     `sampled_q` (n_critics, M, B) are the critics at M sampled actions per state, `log_probs`
-    (M, B) their log-densities, `data_q` (n_critics, B, 1) the critics at the dataset actions.
+    (M, B) their log-densities. Summed over states, so chunks of states add up.
     """
-    gap = torch.logsumexp(sampled_q - log_probs, dim=1) - data_q.squeeze(-1)
-    return weight * (gap.mean(dim=1) - threshold)
+    return torch.logsumexp(sampled_q - log_probs, dim=1).sum(dim=1)
+
+
+def conservative_gaps(
+    sampled_lse: torch.Tensor, data_q: torch.Tensor, weight: float, threshold: float
+) -> torch.Tensor:
+    """w·(E_s[logsumexp_j(…)] − E[Q_i(s, a)] − t) per critic: (n_critics,).
+
+    `sampled_lse` is `sampled_logsumexp` over the whole batch, `data_q` (n_critics, B, 1) the
+    critics at the dataset actions.
+    """
+    size = data_q.shape[1]
+    return weight * ((sampled_lse - data_q.squeeze(-1).sum(dim=1)) / size - threshold)
 
 
 def sac_actor_loss(
@@ -138,20 +146,25 @@ class CQL(AgentBase):
             y = batch.rewards + cfg.gamma * (1.0 - batch.terminals) * next_q
             uniform = torch.rand(n * size, self.action_dim, device=obs.device) * 2 - 1
             uniform_log_prob = torch.full((n, size), self.action_dim * math.log(0.5)).to(obs)
-            # rows (set m, state b), m-major: m = 2j at s, 2j + 1 at s' for sample j; then uniform
-            actions = torch.cat([sampled.reshape(2 * n * size, -1), uniform])
+            # (set m, state b): m = 2j at s, 2j + 1 at s' for sample j, then the uniform ones
+            actions = torch.cat([sampled.reshape(2 * n, size, -1), uniform.view(n, size, -1)])
             log_probs = torch.cat([sampled_log_prob.reshape(2 * n, size), uniform_log_prob])
+        sampled_lse = self._sampled_part_backward(obs, actions, log_probs)
         data_q = self.critics(obs, batch.actions)
         td_loss = twin_critic_loss(data_q, y)
-        # every sampled action is valued at s, as d3rlpy does
-        sampled_q = self.critics(obs.repeat(3 * n, 1), actions).view(-1, 3 * n, size)
-        gaps = conservative_loss(
-            sampled_q, log_probs, data_q, cfg.conservative_weight, cfg.alpha_threshold
+        gaps = conservative_gaps(
+            sampled_lse, data_q.detach(), cfg.conservative_weight, cfg.alpha_threshold
         )
         if cfg.alpha_learning_rate > 0:
-            gradient_step(self.alpha_optimizer, -(self._alpha() * gaps.detach()).mean())
-        conservative = (self._alpha().detach() * gaps).sum()
-        gradient_step(self.critic_optimizer, td_loss + conservative)
+            gradient_step(self.alpha_optimizer, -(self._alpha() * gaps).mean())
+        alpha = self._alpha().detach()
+        for param in self.critics.parameters():  # the sampled part went backward at weight 1
+            if param.grad is not None:
+                param.grad.mul_(alpha)
+        data_part = -cfg.conservative_weight * alpha * data_q.mean(dim=(1, 2)).sum()
+        (td_loss + data_part).backward()
+        self.critic_optimizer.step()
+        conservative = (alpha * gaps).sum()
 
         noise = torch.randn(size, self.action_dim, device=obs.device)
         action, log_prob = self.policy.rsample(obs, noise)
@@ -171,6 +184,29 @@ class CQL(AgentBase):
             "temperature": temperature.item(),
             "alpha": self._alpha().item(),
         }
+
+    def _sampled_part_backward(
+        self, obs: torch.Tensor, actions: torch.Tensor, log_probs: torch.Tensor
+    ) -> torch.Tensor:
+        """Zero the critics' gradients, then backward w·E_s[logsumexp] chunk by chunk of states.
+
+        Every sampled action is valued at s, as d3rlpy does. Returns the detached
+        `sampled_logsumexp` of the whole batch. Its 3N·B activation rows are 3N times the
+        batch's; in chunks of `conservative_chunk_rows` they stay in cache, which halves the
+        step's time on CPU at batch 8,192 (BENCHMARKS.md, "The algorithm family").
+        """
+        sets, size = actions.shape[:2]
+        chunk_rows = self.cfg.conservative_chunk_rows
+        states = size if chunk_rows <= 0 else max(1, chunk_rows // sets)
+        self.critic_optimizer.zero_grad(set_to_none=True)
+        total = torch.zeros(len(self.critics), device=obs.device)
+        for start in range(0, size, states):
+            chunk = slice(start, start + states)
+            sampled_q = self.critics.forward_action_sets(obs[chunk], actions[:, chunk])
+            lse = sampled_logsumexp(sampled_q.squeeze(-1), log_probs[:, chunk])
+            (self.cfg.conservative_weight / size * lse.sum()).backward()
+            total += lse.detach()
+        return total
 
     def _alpha(self) -> torch.Tensor:
         return self.log_alpha.value.exp().clamp(0.0, ALPHA_MAX)

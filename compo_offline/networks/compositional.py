@@ -65,6 +65,18 @@ class Routing:
         """Group the rows of a batch by the argmax of their (B, 4) one-hot block."""
         return _group_rows(one_hot.argmax(dim=1).unsqueeze(0), one_hot.shape[1])[0]
 
+    def tiled(self, copies: int) -> Routing:
+        """The routing of `copies` copies of the batch stacked: row c·B + b is row b of copy c.
+
+        Each module's group is its group in every copy in turn, so padding stays in proportion.
+        """
+        batch, width = self.module.shape[0], self.padded.shape[1]
+        shift = torch.arange(copies, device=self.padded.device)
+        padded = self.padded.unsqueeze(1) + shift.view(1, -1, 1) * batch
+        padded = padded.masked_fill(self.padded.unsqueeze(1) == batch, copies * batch)
+        slot = self.slot.unsqueeze(0) + shift.unsqueeze(1) * width
+        return Routing(padded.flatten(1), self.module.repeat(copies), slot.flatten())
+
 
 def _group_rows(modules: torch.Tensor, n: int) -> list[Routing]:
     """The Routing of each row of `modules` ((axes, B) module indices in [0, n)).
@@ -259,16 +271,46 @@ class CompositionalNetwork(nn.Module):
 
     def forward(self, obs: torch.Tensor, action: torch.Tensor | None = None) -> torch.Tensor:
         """(B, 93) observations [and (B, action_dim) actions] → (B, out_dim)."""
+        return self._axes(obs, self._routes(obs).axes, COMPOSITIONAL_CHAIN, None, action)
+
+    def forward_action_sets(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """A critic at M action sets: (B, 93) observations, (M, B, action_dim) → (M, B, out_dim).
+
+        Only the robot module reads the action, so the modules before it run once per state,
+        not once per set; the robot module runs on the M·B rows.
+        """
+        sets, size, action_dim = actions.shape
+        routings = self._routes(obs).axes
+        *before, last = COMPOSITIONAL_CHAIN
+        prev = self._axes(obs, routings, before, None, None)
+        return self._axes(
+            obs.repeat(sets, 1),
+            {last: routings[last].tiled(sets)},
+            [last],
+            prev.repeat(sets, 1),
+            actions.reshape(sets * size, action_dim),
+        ).view(sets, size, -1)
+
+    def _routes(self, obs: torch.Tensor) -> Routes:
         cache = _ACTIVE_CACHE.get()
-        routes = Routes.of(obs, self.layout) if cache is None else cache.routes(obs, self.layout)
-        prev: torch.Tensor | None = None
-        for axis in COMPOSITIONAL_CHAIN:
+        return Routes.of(obs, self.layout) if cache is None else cache.routes(obs, self.layout)
+
+    def _axes(
+        self,
+        obs: torch.Tensor,
+        routings: Mapping[str, Routing],
+        axes: Sequence[str],
+        prev: torch.Tensor | None,
+        action: torch.Tensor | None,
+    ) -> torch.Tensor:
+        """The modules of `axes` in chain order, from the output `prev` of the axis before."""
+        for axis in axes:
             own = obs[:, self.layout.groups[MODULE_INPUTS[axis]]]
             if axis == "robot" and self.action_dim:
                 assert action is not None, "this network needs an action"
                 own = torch.cat([own, action], dim=-1)
             output_act = self.output_act if axis == "robot" else None
-            prev = self._route(self.stack(axis), routes.axes[axis], own, prev, output_act)
+            prev = self._route(self.stack(axis), routings[axis], own, prev, output_act)
         assert prev is not None
         return prev
 

@@ -9,12 +9,14 @@ The state-dict keys are those of an `nn.ModuleList` of the critics (`0.…`, `1.
 from __future__ import annotations
 
 import copy
-from typing import Any
+from typing import Any, cast
 
 import torch
 from torch import nn
 
 from compo_offline.networks import build_network
+from compo_offline.networks.compositional import CompositionalNetwork
+from compo_offline.networks.mlp import MLP
 
 
 class CriticList(nn.ModuleList):
@@ -23,6 +25,15 @@ class CriticList(nn.ModuleList):
     def forward(self, obs: torch.Tensor, action: torch.Tensor | None = None) -> torch.Tensor:
         """(B, obs_dim) [and (B, action_dim)] → (n, B, out_dim)."""
         return torch.stack([critic(obs, action) for critic in self])
+
+    def forward_action_sets(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """(B, obs_dim) observations and (M, B, action_dim) action sets → (n, M, B, out_dim).
+
+        Each critic computes the part that reads only the observation once per state (see its
+        `forward_action_sets`).
+        """
+        critics = cast("list[MLP | CompositionalNetwork]", list(self))
+        return torch.stack([critic.forward_action_sets(obs, actions) for critic in critics])
 
     def member(
         self, index: int, obs: torch.Tensor, action: torch.Tensor | None = None

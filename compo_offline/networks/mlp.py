@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import itertools
 from collections.abc import Sequence
+from typing import cast
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from compo_offline.networks.compositional import ACTIVATIONS
@@ -40,3 +42,13 @@ class MLP(nn.Module):
             assert action is not None, "this network needs an action"
             obs = torch.cat([obs, action], dim=-1)
         return self.net(obs)
+
+    def forward_action_sets(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """A critic at M action sets: (B, in_dim) observations, (M, B, action_dim) → (M, B, out).
+
+        The first layer's observation part (and bias) is computed once per state, not per set.
+        """
+        first = cast(nn.Linear, self.net[0])
+        obs_dim = obs.shape[-1]
+        shared = F.linear(obs, first.weight[:, :obs_dim], first.bias)
+        return self.net[1:](shared + F.linear(actions, first.weight[:, obs_dim:]))

@@ -12,7 +12,12 @@ import torch
 from compo_offline.algos import algorithms, display_names
 from compo_offline.algos.awac import awac_weights
 from compo_offline.algos.base import twin_critic_loss
-from compo_offline.algos.cql import conservative_loss, sac_actor_loss, temperature_loss
+from compo_offline.algos.cql import (
+    conservative_gaps,
+    sac_actor_loss,
+    sampled_logsumexp,
+    temperature_loss,
+)
 from compo_offline.algos.iql import advantage_weights, expectile_loss
 from compo_offline.algos.td3bc import smoothed_target_action, td3bc_actor_loss
 from compo_offline.networks.heads import squashed_log_prob
@@ -143,13 +148,40 @@ def test_td3bc_update_by_hand_and_the_policy_delay() -> None:
     assert infos[1]["actor_loss"] == infos[0]["actor_loss"]  # the last actor update's
 
 
-def test_conservative_loss_by_hand() -> None:
-    sampled_q = torch.tensor([[[1.0], [2.0]]])  # 1 critic, 2 samples, 1 state
-    log_probs = torch.tensor([[0.0], [math.log(2.0)]])
-    data_q = torch.tensor([[[0.5]]])
-    gap = math.log(math.exp(1.0) + math.exp(2.0) / 2) - 0.5
-    loss = conservative_loss(sampled_q, log_probs, data_q, weight=5.0, threshold=10.0)
-    assert loss.tolist() == pytest.approx([5.0 * (gap - 10.0)])
+def test_conservative_gaps_by_hand() -> None:
+    sampled_q = torch.tensor([[[1.0, 0.0], [2.0, 3.0]]])  # 1 critic, 2 samples, 2 states
+    log_probs = torch.tensor([[0.0, 0.0], [math.log(2.0), 0.0]])
+    data_q = torch.tensor([[[0.5], [1.0]]])
+    lse = math.log(math.exp(1.0) + math.exp(2.0) / 2) + math.log(1 + math.exp(3.0))
+    assert sampled_logsumexp(sampled_q, log_probs).tolist() == pytest.approx([lse])
+    gaps = conservative_gaps(torch.tensor([lse]), data_q, weight=5.0, threshold=10.0)
+    assert gaps.tolist() == pytest.approx([5.0 * ((lse - 1.5) / 2 - 10.0)])
+
+
+@pytest.mark.parametrize("alpha_learning_rate", [0.0, 1e-2])
+def test_cql_chunks_of_states_give_the_whole_batch_update(alpha_learning_rate: float) -> None:
+    """Chunked backward of the conservative term (1 state a chunk) = the whole batch at once."""
+    overrides = (
+        *SMALL_MLP,
+        "algo.n_action_samples=3",
+        f"algo.alpha_learning_rate={alpha_learning_rate}",
+    )
+    batch = synthetic_batch(5, seed=2)
+    agents, infos = [], []
+    for chunk_rows in (0, 9):  # 9 rows = one state of 3 sets × 3 samples
+        agent = make_algorithm(
+            "cql", overrides=(*overrides, f"algo.conservative_chunk_rows={chunk_rows}")
+        )
+        torch.manual_seed(4)
+        infos.append([agent.update(batch) for _ in range(2)])
+        agents.append(agent)
+    for whole, chunked in zip(*infos, strict=True):
+        assert chunked == pytest.approx(whole, rel=1e-5)
+    for whole, chunked in zip(
+        agents[0].critics.parameters(), agents[1].critics.parameters(), strict=True
+    ):
+        torch.testing.assert_close(chunked, whole, rtol=1e-4, atol=2e-5)  # lr 3e-4 a step
+    assert (agents[1].log_alpha.value.item() != 0.0) == (alpha_learning_rate > 0)
 
 
 def test_sac_actor_and_temperature_losses_by_hand() -> None:

@@ -253,3 +253,38 @@ def test_shared_routing_routes_each_batch_once(network_cfg, monkeypatch) -> None
     nets["value"](obs)  # the block is over: routing per call again
     nets["value"](obs)
     assert len(calls) == 6
+
+
+def test_a_tiled_routing_is_the_routing_of_the_stacked_copies() -> None:
+    one_hot = torch.eye(4)[torch.tensor([2, 0, 2, 3, 2])]
+    tiled = Routing.from_one_hot(one_hot).tiled(3)
+    assert tiled.padded[tiled.module, tiled.slot].tolist() == list(range(15))
+    stacked = Routing.from_one_hot(one_hot.repeat(3, 1))
+    for k in range(4):  # the same rows in each module's group, padding aside
+        assert sorted(set(tiled.padded[k].tolist()) - {15}) == sorted(
+            set(stacked.padded[k].tolist()) - {15}
+        )
+
+
+@pytest.mark.parametrize("name", ["mlp", "compositional"])
+@pytest.mark.parametrize("shared", [False, True])
+def test_a_critic_at_action_sets_equals_the_critic_on_repeated_states(
+    name: str, shared: bool
+) -> None:
+    """forward_action_sets(obs, (M, B, A)) = forward(obs repeated M times, the M·B actions)."""
+    generator = torch.Generator().manual_seed(5)
+    torch.manual_seed(5)
+    critic = build_network(
+        compose("train", [f"network={name}"]).network, 1, obs_dim=93, action_dim=8
+    ).double()
+    obs = random_batch(37, generator)
+    actions = torch.rand(4, 37, 8, generator=generator, dtype=torch.float64) * 2 - 1
+    with shared_routing(obs) if shared else nullcontext():
+        sets = critic.forward_action_sets(obs, actions)
+    repeated = critic(obs.repeat(4, 1), actions.reshape(-1, 8)).view(4, 37, 1)
+    torch.testing.assert_close(sets, repeated, atol=1e-10, rtol=0)
+    weights = torch.randn(sets.shape, generator=generator, dtype=torch.float64)
+    grads = torch.autograd.grad((sets * weights).sum(), list(critic.parameters()))
+    expected = torch.autograd.grad((repeated * weights).sum(), list(critic.parameters()))
+    for grad, want in zip(grads, expected, strict=True):
+        torch.testing.assert_close(grad, want, atol=1e-10, rtol=0)
