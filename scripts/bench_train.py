@@ -29,15 +29,18 @@ Every figure is the median over the timed steps, after warm-up steps. Data: `--t
 `--rows-per-task` rows: 93-dim float32 observations with the tasks' one-hot ids, 8-dim actions
 in [-1, 1], rewards in [0, 1], 500-step episodes, a fifth of them ending early on a terminal.
 
-Targets (fp32, 1 thread, full step): BC ≥ 2× and IQL ≥ 1.5× d3rlpy 2.8.1 at batch ≥ 8192; CP-BC
-≥ 15 and CP-IQL ≥ 2.8 steps/s at 8192 (2× the paper's d3rlpy-1.1.1 code, 7.5 and 1.4). Quoted
-anchors on this machine class: d3rlpy 2.8.1 BC 69 / 4.8 / 0.65 at 1024 / 8192 / 57344, IQL 16.8 /
-2.0; the paper's code CP-BC 40.5 / 7.5, CP-IQL 6.1 / 1.4 at 1024 / 8192.
+Targets (fp32, 1 thread, full step) at batch ≥ 8192: BC ≥ 2×, IQL ≥ 2× (issue 16), and TD3+BC,
+CQL, AWAC ≥ 1.5× (issue 14) d3rlpy 2.8.1; CP-BC ≥ 15 and CP-IQL ≥ 2.8 steps/s at 8192 (2× the
+paper's d3rlpy-1.1.1 code, 7.5 and 1.4). Quoted anchors on this machine class: d3rlpy 2.8.1 BC 69
+/ 4.8 / 0.65 at 1024 / 8192 / 57344, IQL 16.8 / 2.0; the paper's code CP-BC 40.5 / 7.5, CP-IQL 6.1
+/ 1.4 at 1024 / 8192.
 
 Usage: .venv/bin/python scripts/bench_train.py [--quick] [--batches 1024 8192 57344]
            [--algos bc iql cp_bc cp_iql] [--d3rlpy-python /tmp/d3venv/bin/python]
            [--seconds 5] [--tasks 32] [--rows-per-task 25000] [--random-tasks] [--json FILE]
-           [--device cuda]
+           [--device cuda] [--no-bf16 | --force-bf16]
+bf16 is timed only where the device runs bf16 matmuls natively (a 256³ probe, at least a quarter
+of fp32's rate); on CPUs that emulate it the bf16 columns read "—" and the header says why.
 The results table goes to stdout, progress to stderr. Only numpy and torch are imported at the
 top: the d3rlpy side runs in an interpreter without this project.
 """
@@ -75,7 +78,7 @@ OBS_DIM, ACTION_DIM, ID_DIM, HORIZON = 93, 8, 16, 500
 RESULT_MARK = "BENCH_TRAIN_RESULT "
 # Quoted anchors (steps/s on this machine class, not measured here) and the issue's targets.
 PAPER_CP = {"cp_bc": {1024: 40.5, 8192: 7.5}, "cp_iql": {1024: 6.1, 8192: 1.4}}
-TARGET_VS_D3RLPY = {"bc": 2.0, "iql": 1.5, "td3bc": 1.5, "cql": 1.5, "awac": 1.5}  # × d3rlpy
+TARGET_VS_D3RLPY = {"bc": 2.0, "iql": 2.0, "td3bc": 1.5, "cql": 1.5, "awac": 1.5}  # × d3rlpy
 # 2.8.1 at batch >= 8192
 TARGET_CP = {"cp_bc": 15.0, "cp_iql": 2.8}  # steps/s at batch 8192
 
@@ -547,11 +550,23 @@ def time_mms(
     return statistics.median(times)
 
 
-def peak_gflops(dtype: torch.dtype, device: str = "cpu") -> float:
-    """GFLOP/s of a 2048³ torch.mm with one thread (median of 5)."""
-    n = 2048
-    seconds = time_mms([(n, n, n)], dtype, 5, device)
+def peak_gflops(dtype: torch.dtype, device: str = "cpu", n: int = 2048, repeats: int = 5) -> float:
+    """GFLOP/s of an n³ torch.mm with one thread (median of `repeats`)."""
+    seconds = time_mms([(n, n, n)], dtype, repeats, device)
     return 2 * n**3 / seconds / 1e9
+
+
+def bf16_is_native(device: str) -> tuple[bool, str]:
+    """Whether bf16 matmuls run at least at a quarter of fp32's rate, and the probe's words.
+
+    CPUs without bf16 instructions (no AVX512-BF16 or AMX) emulate it about 50-80× slower than
+    fp32; timing bf16 steps there takes hours and says nothing about autocast, so it is skipped.
+    """
+    fp32, bf16 = (
+        peak_gflops(dt, device, n=256, repeats=3) for dt in (torch.float32, torch.bfloat16)
+    )
+    words = f"256³ mm: bf16 {bf16:.1f} vs fp32 {fp32:.1f} GFLOP/s"
+    return bf16 >= fp32 / 4, words
 
 
 def module_counts(batch: Any) -> dict[str, list[int]]:
@@ -595,7 +610,9 @@ def measure_ours(
     device = torch.device(args.device)
     timing = timing_for(batch, args.quick, args.seconds)
     out: dict[str, dict[str, float] | None] = {}
-    cases = ["fp32", "bf16"] + (["masked"] if algo.startswith("cp_") else [])
+    cases = (
+        ["fp32"] + (["bf16"] if args.bf16 else []) + (["masked"] if algo.startswith("cp_") else [])
+    )
     for case in cases:
         torch.manual_seed(args.seed)
         with masked_reference() if case == "masked" else nullcontext():
@@ -620,7 +637,7 @@ def measure_ours(
         "gflop": sum(2 * m * k * n for m, k, n in mms) / 1e9,
         "mm_calls": len(mms),
         "fp32_s": time_mms(mms, torch.float32, repeats, args.device),
-        "bf16_s": time_mms(mms, torch.bfloat16, repeats, args.device),
+        "bf16_s": time_mms(mms, torch.bfloat16, repeats, args.device) if args.bf16 else math.nan,
         "padding": padding_factor(counts) if algo.startswith("cp_") else 1.0,
     }
     return out
@@ -691,14 +708,18 @@ def report(
         f"# python {platform.python_version()}  torch {torch.__version__}  "
         f"numpy {np.__version__}  threads 1  {d3_words}"
     )
+    malloc = "reused (compo_offline.allocator)" if info["reuse_memory"] else "glibc defaults"
+    print(f"# ours: freed memory {malloc}; d3rlpy: glibc defaults")
     print(
         f"# data: {len(info['tasks'])} tasks × {args.rows_per_task:,} rows (seed {args.seed}), "
         f"{info['draw']}; load average at start {load}"
     )
-    print(
-        f"# peak 2048³ torch.mm, 1 thread: fp32 {info['peak_fp32']:.0f} GFLOP/s, "
+    bf16_peak = (
         f"bf16 {info['peak_bf16']:.0f} GFLOP/s"
+        if args.bf16
+        else f"bf16 not timed ({info['bf16_note']})"
     )
+    print(f"# peak 2048³ torch.mm, 1 thread: fp32 {info['peak_fp32']:.0f} GFLOP/s, {bf16_peak}")
     for algo, diff in info["reference_check"].items():
         print(f"# masked reference {algo}: first-step losses within {diff:.1e} (relative) of ours")
     print("# full step = train.update_step, sample + update (d3rlpy: its sample + update);")
@@ -731,8 +752,9 @@ def report(
             else ("—", "—")
         )
         fraction = r["floor"]["fp32_s"] * fp32 if r.get("floor") else math.nan
+        bf16_rate = r["bf16"]["steps_per_s"] if r.get("bf16") else None
         print(
-            f"| {algo} | {batch:,} | {rate(fp32)} | {rate(r['bf16']['steps_per_s'])} | "
+            f"| {algo} | {batch:,} | {rate(fp32)} | {rate(bf16_rate)} | "
             f"{d3_cell} | {ratio_cell} | {masked_cells[0]} | {masked_cells[1]} | "
             f"{fraction:.2f} | {target_cell(algo, batch, fp32, anchor)} |"
         )
@@ -746,14 +768,18 @@ def report(
         algo, batch_text = key.split("/")
         if not r.get("floor"):
             continue
-        floor, fp32, bf16 = r["floor"], r["fp32"], r["bf16"]
+        floor, fp32, bf16 = r["floor"], r["fp32"], r.get("bf16")
         steps = "/".join(str(r[c]["steps"]) for c in ("fp32", "bf16", "masked") if r.get(c))
+        bf16_cells = (
+            f"{floor['bf16_s'] * 1e3:.1f} | {bf16['median_s'] * 1e3:.1f} | "
+            f"{floor['bf16_s'] / bf16['median_s']:.2f}"
+            if bf16
+            else "— | — | —"
+        )
         print(
             f"| {algo} | {int(batch_text):,} | {floor['gflop']:.2f} | {floor['mm_calls']} | "
             f"{floor['padding']:.2f} | {floor['fp32_s'] * 1e3:.1f} | "
-            f"{fp32['median_s'] * 1e3:.1f} | {floor['bf16_s'] * 1e3:.1f} | "
-            f"{bf16['median_s'] * 1e3:.1f} | {floor['bf16_s'] / bf16['median_s']:.2f} | "
-            f"{steps} |"
+            f"{fp32['median_s'] * 1e3:.1f} | {bf16_cells} | {steps} |"
         )
     print()
     print(
@@ -786,6 +812,16 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     )
     parser.add_argument("--json", type=Path, help="also write the raw results here")
     parser.add_argument("--device", default="cpu", help="torch device of our agents (d3rlpy: cpu)")
+    parser.add_argument("--no-bf16", dest="bf16", action="store_false", help="fp32 steps only")
+    parser.add_argument(
+        "--default-malloc",
+        dest="reuse_memory",
+        action="store_false",
+        help="ours without compo train's glibc malloc settings (compo_offline.allocator)",
+    )
+    parser.add_argument(
+        "--force-bf16", action="store_true", help="time bf16 even where the device emulates it"
+    )
     parser.add_argument("--d3rlpy-child", help=argparse.SUPPRESS)  # JSON spec, in the d3rlpy venv
     args = parser.parse_args(argv)
     if args.quick and args.rows_per_task == parser.get_default("rows_per_task"):
@@ -800,10 +836,12 @@ def main(argv: Sequence[str] | None = None) -> None:
         d3rlpy_child(json.loads(args.d3rlpy_child))
         return
 
+    from compo_offline.allocator import reuse_freed_memory
     from compo_offline.config import compose
     from compo_offline.tasks import observation_layout
 
     torch.set_num_threads(1)
+    reused = reuse_freed_memory() if args.reuse_memory else False  # as compo train does
     started = time.perf_counter()
     load = os.getloadavg()
     layout = observation_layout(True)
@@ -833,9 +871,17 @@ def main(argv: Sequence[str] | None = None) -> None:
         digest = checksum(arrays)
         replay = build_replay(arrays, tasks)
         hello = worker.ready() if worker else None  # its data is built: nothing else runs now
+        bf16_note = "--no-bf16"
+        if args.bf16:
+            native, bf16_note = bf16_is_native(args.device)
+            if not native and not args.force_bf16:
+                args.bf16 = False
+                bf16_note = f"emulated on this device, {bf16_note}; --force-bf16 times it anyway"
+        if not args.bf16:
+            print(f"# bf16 not timed: {bf16_note}", file=sys.stderr, flush=True)
         peak = {
             "fp32": peak_gflops(torch.float32, args.device),
-            "bf16": peak_gflops(torch.bfloat16, args.device),
+            "bf16": peak_gflops(torch.bfloat16, args.device) if args.bf16 else math.nan,
         }
         reference_check = {
             algo: check_reference(compose("train", [f"algo={algo}"]), replay, args.seed)
@@ -858,6 +904,8 @@ def main(argv: Sequence[str] | None = None) -> None:
         "load": load,
         "peak_fp32": peak["fp32"],
         "peak_bf16": peak["bf16"],
+        "bf16_note": bf16_note,
+        "reuse_memory": reused,
         "reference_check": reference_check,
         "d3rlpy_note": "skipped" if anchored else "not run (no bc or iql asked)",
     }
