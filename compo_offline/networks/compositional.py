@@ -20,7 +20,7 @@ from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from contextvars import ContextVar
 from dataclasses import dataclass
-from typing import cast
+from typing import Any, cast
 
 import torch
 from torch import nn
@@ -56,9 +56,30 @@ class ModuleSpec:
 class Routing:
     """Where each row goes for one axis: padded row indices per module and their inverse."""
 
-    padded: torch.Tensor  # (4, rows_max) indices into the batch; padding points at row B
+    # (4, rows_max) indices into the batch. Padding slots point at row 0: their outputs are never
+    # read back, so their gradients are exact zeros, and no zero row is appended to every input.
+    padded: torch.Tensor
     module: torch.Tensor  # (B,) module of each row
     slot: torch.Tensor  # (B,) position of each row within its module's group
+
+    @functools.cached_property
+    def unpadded(self) -> torch.Tensor:
+        """(B,) each row's index in the flattened (4 · rows_max) padded layout."""
+        return self.module * self.padded.shape[1] + self.slot
+
+    @functools.cached_property
+    def padded_to_end(self) -> torch.Tensor:
+        """`padded` flattened, with the padding slots pointing at row B instead of row 0."""
+        flat = torch.full_like(self.padded.flatten(), self.module.shape[0])
+        return flat.index_copy_(0, self.unpadded, self.padded.flatten()[self.unpadded])
+
+    def group(self, rows: torch.Tensor) -> torch.Tensor:
+        """(B, d) rows → (4, rows_max, d) grouped by module (padding slots copy row 0)."""
+        return cast(torch.Tensor, _GroupRows.apply(rows, self)).view(*self.padded.shape, -1)
+
+    def ungroup(self, grouped: torch.Tensor) -> torch.Tensor:
+        """(4, rows_max, d) grouped rows → (B, d) in batch order; the padding slots are dropped."""
+        return cast(torch.Tensor, _UngroupRows.apply(grouped.flatten(0, 1), self))
 
     @staticmethod
     def from_one_hot(one_hot: torch.Tensor) -> Routing:
@@ -73,9 +94,43 @@ class Routing:
         batch, width = self.module.shape[0], self.padded.shape[1]
         shift = torch.arange(copies, device=self.padded.device)
         padded = self.padded.unsqueeze(1) + shift.view(1, -1, 1) * batch
-        padded = padded.masked_fill(self.padded.unsqueeze(1) == batch, copies * batch)
         slot = self.slot.unsqueeze(0) + shift.unsqueeze(1) * width
         return Routing(padded.flatten(1), self.module.repeat(copies), slot.flatten())
+
+
+class _GroupRows(torch.autograd.Function):
+    """Row gathers both ways by `index_select` (4-5x faster on CPU than advanced indexing and
+    its scatter-add backward). Exact because each row has one real slot and a padding slot's
+    gradient is zero: its output is never read back."""
+
+    @staticmethod
+    def forward(rows: torch.Tensor, routing: Routing) -> torch.Tensor:
+        return rows.index_select(0, routing.padded.flatten())
+
+    @staticmethod
+    def setup_context(ctx: Any, inputs: tuple[Any, ...], output: Any) -> None:
+        ctx.routing = inputs[1]
+
+    @staticmethod
+    def backward(ctx: Any, grad: torch.Tensor) -> tuple[torch.Tensor, None]:
+        return _UngroupRows.apply(grad, ctx.routing), None
+
+
+class _UngroupRows(torch.autograd.Function):
+    """The inverse of `_GroupRows`: the real slots back in batch order."""
+
+    @staticmethod
+    def forward(grouped: torch.Tensor, routing: Routing) -> torch.Tensor:
+        return grouped.index_select(0, routing.unpadded)
+
+    @staticmethod
+    def setup_context(ctx: Any, inputs: tuple[Any, ...], output: Any) -> None:
+        ctx.routing = inputs[1]
+
+    @staticmethod
+    def backward(ctx: Any, grad: torch.Tensor) -> tuple[torch.Tensor, None]:
+        with_zero_row = torch.cat([grad, grad.new_zeros(1, grad.shape[1])])  # the padding's
+        return with_zero_row.index_select(0, ctx.routing.padded_to_end), None
 
 
 def _group_rows(modules: torch.Tensor, n: int) -> list[Routing]:
@@ -97,7 +152,7 @@ def _group_rows(modules: torch.Tensor, n: int) -> list[Routing]:
     slot = torch.empty_like(modules).scatter_(1, order, slot_sorted)
     out = []
     for a, width in enumerate(widths):
-        padded = torch.full((n, width), batch, dtype=torch.long, device=device)
+        padded = torch.zeros((n, width), dtype=torch.long, device=device)
         padded[sorted_module[a], slot_sorted[a]] = order[a]
         out.append(Routing(padded, modules[a], slot[a]))
     return out
@@ -322,9 +377,5 @@ class CompositionalNetwork(nn.Module):
         prev: torch.Tensor | None,
         output_act: nn.Module | None,
     ) -> torch.Tensor:
-        def gather(x: torch.Tensor) -> torch.Tensor:
-            padded_rows = torch.cat([x, x.new_zeros(1, x.shape[1])])  # row B: padding
-            return padded_rows[routing.padded]
-
-        out = stack(gather(own), None if prev is None else gather(prev), output_act)
-        return out[routing.module, routing.slot]
+        grouped_prev = None if prev is None else routing.group(prev)
+        return routing.ungroup(stack(routing.group(own), grouped_prev, output_act))

@@ -158,7 +158,7 @@ def test_rlkit_initialisation(network_cfg) -> None:
 def test_routing_groups_rows_by_module() -> None:
     one_hot = torch.eye(4)[torch.tensor([2, 0, 2, 3, 2])]
     routing = Routing.from_one_hot(one_hot)
-    assert routing.padded.tolist() == [[1, 5, 5], [5, 5, 5], [0, 2, 4], [3, 5, 5]]
+    assert routing.padded.tolist() == [[1, 0, 0], [0, 0, 0], [0, 2, 4], [3, 0, 0]]  # pad: row 0
     assert routing.padded[routing.module, routing.slot].tolist() == [0, 1, 2, 3, 4]
 
 
@@ -256,14 +256,11 @@ def test_shared_routing_routes_each_batch_once(network_cfg, monkeypatch) -> None
 
 
 def test_a_tiled_routing_is_the_routing_of_the_stacked_copies() -> None:
-    one_hot = torch.eye(4)[torch.tensor([2, 0, 2, 3, 2])]
-    tiled = Routing.from_one_hot(one_hot).tiled(3)
+    routing = Routing.from_one_hot(torch.eye(4)[torch.tensor([2, 0, 2, 3, 2])])
+    tiled = routing.tiled(3)
     assert tiled.padded[tiled.module, tiled.slot].tolist() == list(range(15))
-    stacked = Routing.from_one_hot(one_hot.repeat(3, 1))
-    for k in range(4):  # the same rows in each module's group, padding aside
-        assert sorted(set(tiled.padded[k].tolist()) - {15}) == sorted(
-            set(stacked.padded[k].tolist()) - {15}
-        )
+    assert tiled.module.tolist() == routing.module.tolist() * 3
+    assert tiled.padded.shape == (4, 3 * routing.padded.shape[1])  # padding in proportion
 
 
 @pytest.mark.parametrize("name", ["mlp", "compositional"])
