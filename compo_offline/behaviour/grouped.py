@@ -25,6 +25,7 @@ from compo_offline.networks.compositional import (
     CompositionalNetwork,
     ModuleStack,
     StackedLinear,
+    select_rows,
 )
 from compo_offline.tasks import COMPOSITIONAL_CHAIN, ObservationLayout
 
@@ -61,11 +62,24 @@ class _AxisGroups:
 
 
 @dataclass(frozen=True)
+class _Link:
+    """A `select_rows` of grouped rows: the rows it reads, and its inverse for the gradient."""
+
+    index: torch.Tensor
+    inverse: torch.Tensor
+    inverse_has_end: bool
+
+    def __call__(self, rows: torch.Tensor) -> torch.Tensor:
+        return select_rows(rows, self.index, self.inverse, self.inverse_has_end)
+
+
+@dataclass(frozen=True)
 class Groups:
     """The grouping of a batch's rows by module on every axis, and how the axes link up."""
 
     axes: list[_AxisGroups]
-    links: list[torch.Tensor]  # axis a's gather of axis a-1's grouped output (a >= 1)
+    links: list[_Link]  # axis a's slots read from axis a-1's grouped output (a >= 1)
+    ungroup: _Link  # the robot axis' grouped output back in batch order
 
     @staticmethod
     def of(obs: torch.Tensor, layout: ObservationLayout) -> Groups:
@@ -76,10 +90,14 @@ class Groups:
         ]
         links = []
         for before, groups in itertools.pairwise(axes):
-            # a padding slot (row B) reads a zero row after the previous grouped rows
-            end = torch.tensor([before.gather.numel()], device=obs.device)
-            links.append(torch.cat([before.flat, end])[groups.gather])
-        return Groups(axes, links)
+            # a padding slot reads slot 0 (its output is never read back); in the other
+            # direction, a padding slot of the axis before is read by no slot: the end row
+            index = torch.cat([before.flat, before.flat.new_zeros(1)])[groups.gather.flatten()]
+            end = torch.tensor([groups.gather.numel()], device=obs.device)
+            inverse = torch.cat([groups.flat, end])[before.gather.flatten()]
+            links.append(_Link(index, inverse, before.padded))
+        last = axes[-1]
+        return Groups(axes, links, _Link(last.flat, last.gather.flatten(), last.padded))
 
 
 class GroupedBatch:
@@ -118,13 +136,13 @@ class GroupedBatch:
         prev: torch.Tensor | None = None
         for k, (axis, axis_groups) in enumerate(zip(COMPOSITIONAL_CHAIN, groups.axes, strict=True)):
             if prev is not None:  # the previous axis' output, regrouped for this one
-                prev = _pad(prev.flatten(0, 1), axis_groups.padded)[groups.links[k - 1]]
+                prev = groups.links[k - 1](prev.flatten(0, 1)).view(*axis_groups.gather.shape, -1)
             output_act = net.output_act if axis == "robot" else None
             prev = _present_modules(
                 net.stack(axis), axis_groups.modules, self._own[k], prev, output_act
             )
         assert prev is not None
-        return prev.flatten(0, 1)[groups.axes[-1].flat]
+        return groups.ungroup(prev.flatten(0, 1))
 
 
 def _pad(rows: torch.Tensor, padded: bool) -> torch.Tensor:

@@ -75,11 +75,13 @@ class Routing:
 
     def group(self, rows: torch.Tensor) -> torch.Tensor:
         """(B, d) rows → (4, rows_max, d) grouped by module (padding slots copy row 0)."""
-        return cast(torch.Tensor, _GroupRows.apply(rows, self)).view(*self.padded.shape, -1)
+        grouped = select_rows(rows, self.padded.flatten(), self.unpadded, False)
+        return grouped.view(*self.padded.shape, -1)
 
     def ungroup(self, grouped: torch.Tensor) -> torch.Tensor:
         """(4, rows_max, d) grouped rows → (B, d) in batch order; the padding slots are dropped."""
-        return cast(torch.Tensor, _UngroupRows.apply(grouped.flatten(0, 1), self))
+        has_padding = self.padded.numel() > self.module.shape[0]
+        return select_rows(grouped.flatten(0, 1), self.unpadded, self.padded_to_end, has_padding)
 
     @staticmethod
     def from_one_hot(one_hot: torch.Tensor) -> Routing:
@@ -98,39 +100,39 @@ class Routing:
         return Routing(padded.flatten(1), self.module.repeat(copies), slot.flatten())
 
 
-class _GroupRows(torch.autograd.Function):
-    """Row gathers both ways by `index_select` (4-5x faster on CPU than advanced indexing and
-    its scatter-add backward). Exact because each row has one real slot and a padding slot's
-    gradient is zero: its output is never read back."""
+class _SelectRows(torch.autograd.Function):
+    """`rows.index_select(0, index)`, whose backward is an `index_select` too.
+
+    For gathers where each input row is read by at most one output row that matters (the others
+    are padding, whose outputs are never read back, so their gradients are exact zeros):
+    `inverse[j]` is the output row that reads input row j, or len(output) where none does (then
+    `inverse_has_end`, and row j's gradient is zero). On CPU this is 4-5x faster than advanced
+    indexing and its scatter-add backward.
+    """
 
     @staticmethod
-    def forward(rows: torch.Tensor, routing: Routing) -> torch.Tensor:
-        return rows.index_select(0, routing.padded.flatten())
-
-    @staticmethod
-    def setup_context(ctx: Any, inputs: tuple[Any, ...], output: Any) -> None:
-        ctx.routing = inputs[1]
-
-    @staticmethod
-    def backward(ctx: Any, grad: torch.Tensor) -> tuple[torch.Tensor, None]:
-        return _UngroupRows.apply(grad, ctx.routing), None
-
-
-class _UngroupRows(torch.autograd.Function):
-    """The inverse of `_GroupRows`: the real slots back in batch order."""
-
-    @staticmethod
-    def forward(grouped: torch.Tensor, routing: Routing) -> torch.Tensor:
-        return grouped.index_select(0, routing.unpadded)
+    def forward(
+        rows: torch.Tensor, index: torch.Tensor, inverse: torch.Tensor, inverse_has_end: bool
+    ) -> torch.Tensor:
+        return rows.index_select(0, index)
 
     @staticmethod
     def setup_context(ctx: Any, inputs: tuple[Any, ...], output: Any) -> None:
-        ctx.routing = inputs[1]
+        ctx.index, ctx.inverse, ctx.inverse_has_end = inputs[1:]
 
     @staticmethod
-    def backward(ctx: Any, grad: torch.Tensor) -> tuple[torch.Tensor, None]:
-        with_zero_row = torch.cat([grad, grad.new_zeros(1, grad.shape[1])])  # the padding's
-        return with_zero_row.index_select(0, ctx.routing.padded_to_end), None
+    def backward(ctx: Any, grad: torch.Tensor) -> tuple[torch.Tensor | None, ...]:
+        if ctx.inverse_has_end:
+            grad = torch.cat([grad, grad.new_zeros(1, *grad.shape[1:])])
+        has_end = bool(ctx.index.shape[0] > ctx.inverse.shape[0])  # the forward's padding
+        return select_rows(grad, ctx.inverse, ctx.index, has_end), None, None, None
+
+
+def select_rows(
+    rows: torch.Tensor, index: torch.Tensor, inverse: torch.Tensor, inverse_has_end: bool
+) -> torch.Tensor:
+    """Rows `index` of `rows`, differentiable through `inverse` (see `_SelectRows`)."""
+    return cast(torch.Tensor, _SelectRows.apply(rows, index, inverse, inverse_has_end))
 
 
 def _group_rows(modules: torch.Tensor, n: int) -> list[Routing]:
