@@ -71,7 +71,7 @@ from torch import nn
 ALGOS = (
     "bc", "iql", "td3bc", "cql", "awac", "cp_bc", "cp_iql", "cp_td3bc", "cp_cql", "cp_awac"
 )  # fmt: skip
-FLOOR_ALGOS = ("bc", "iql", "cp_bc", "cp_iql")  # the matmul floor is modelled for these
+FLOOR_ALGOS = ("bc", "iql", "awac", "cp_bc", "cp_iql")  # the matmul floor is modelled for these
 BATCHES = (1024, 8192, 57344)
 DEFAULT_D3RLPY = "/tmp/d3venv/bin/python"
 OBS_DIM, ACTION_DIM, ID_DIM, HORIZON = 93, 8, 16, 500
@@ -505,18 +505,26 @@ def backward_mms(layers: list[Layer]) -> list[tuple[int, int, int]]:
 
 def update_mms(agent: Any, counts: dict[str, list[int]], batch: int) -> list[tuple[int, int, int]]:
     """The matmuls of one `update`, in the order the algorithm runs its passes."""
+    from compo_offline.algos.awac import AWAC
     from compo_offline.algos.iql import IQL
 
-    if not isinstance(agent, IQL):
+    if not isinstance(agent, IQL | AWAC):
         policy = network_layers(agent.policy, counts, batch)
         return forward_mms(policy) + backward_mms(policy)
     critics = [network_layers(c, counts, batch) for c in agent.critics]
+    critics_forward = [mm for c in critics for mm in forward_mms(c)]
+    critics_backward = [mm for c in reversed(critics) for mm in backward_mms(c)]
+    if isinstance(agent, AWAC):
+        policy = network_layers(agent.policy.mean, counts, batch)
+        mms = forward_mms(policy) + critics_forward  # μ(s') and the target critics, no grad
+        mms += critics_forward + critics_backward + forward_mms(policy)
+        mms += critics_forward * (1 + agent.cfg.n_action_samples)  # Q(s, a) and V(s), no grad
+        return mms + backward_mms(policy)
     value = network_layers(agent.value, counts, batch)
     policy = network_layers(agent.policy.mean, counts, batch)
-    mms = [mm for c in critics for mm in forward_mms(c)]  # target critics (same shapes)
-    mms += forward_mms(value)  # V(s'), no grad
-    mms += [mm for c in critics for mm in forward_mms(c)] + forward_mms(value)
-    mms += backward_mms(value) + [mm for c in reversed(critics) for mm in backward_mms(c)]
+    mms = critics_forward + forward_mms(value)  # target critics (same shapes) and V(s'), no grad
+    mms += critics_forward + forward_mms(value)
+    mms += backward_mms(value) + critics_backward
     mms += forward_mms(value)  # V(s) for the advantage weights, no grad
     return mms + forward_mms(policy) + backward_mms(policy)
 
