@@ -188,13 +188,12 @@ class MultiTaskPPO:
     @torch.no_grad()
     def explore(
         self, batch: GroupedBatch, noise: npt.NDArray[np.floating[Any]]
-    ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32], npt.NDArray[np.float32]]:
-        """Actions mean + std · noise (unclipped), their log-probabilities and V(obs)."""
+    ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
+        """Actions mean + std · noise (unclipped) and their log-probabilities."""
         mean = batch(self.actor)
         action = mean + self.policy.log_std.exp() * torch.as_tensor(noise, device=self.device)
         log_prob = self.policy.log_prob(mean, action)
-        value = batch(self.critic).squeeze(-1)
-        return action.cpu().numpy(), log_prob.cpu().numpy(), value.cpu().numpy()
+        return action.cpu().numpy(), log_prob.cpu().numpy()
 
     @torch.no_grad()
     def value(self, obs: npt.ArrayLike) -> npt.NDArray[np.float32]:
@@ -353,17 +352,17 @@ def train_epochs(
         noise = exploration_noise(seed, ids, epoch, steps, action_shape[0])
         obs_buf = np.zeros((steps, n, *obs.shape[1:]), np.float32)
         act_buf = np.zeros((steps, n, *action_shape), np.float32)
-        logp_buf, val_buf, rew_buf = (np.zeros((steps, n)) for _ in range(3))
+        logp_buf, rew_buf = np.zeros((steps, n)), np.zeros((steps, n))
         next_val, boundary = np.zeros((steps, n)), np.zeros((steps, n), dtype=bool)
         truncated_rows: list[tuple[int, int, np.ndarray]] = []
         # rollout
         batch = agent.batch(obs)
         with single_torch_thread():  # the env workers need the cores while they step
             for t in range(steps):
-                action, log_prob, value = agent.explore(batch, noise[t])
+                action, log_prob = agent.explore(batch, noise[t])
                 executed = np.clip(action, -1.0, 1.0)
                 next_obs, rewards, terminated, truncated, infos = pool.step(executed)
-                obs_buf[t], act_buf[t], logp_buf[t], val_buf[t] = obs, action, log_prob, value
+                obs_buf[t], act_buf[t], logp_buf[t] = obs, action, log_prob
                 rew_buf[t] = rewards
                 boundary[t] = terminated | truncated
                 for e in np.flatnonzero(truncated & ~terminated):  # would have gone on
@@ -373,6 +372,10 @@ def train_epochs(
                                     bool(truncated[e]), step_info(infos[e]))  # fmt: skip
                 obs = next_obs
                 batch = batch.regrouped(agent.tensor(obs))
+        # V of every visited state in one pass after the rollout, not one critic call per step:
+        # the parameters are the rollout's, and each step's policy call halves
+        values = agent.value(obs_buf.reshape(steps * n, -1))
+        val_buf = values.reshape(steps, n).astype(np.float64)
         rollout_s = time.perf_counter() - start
         # GAE: V(s_{t+1}) inside episodes, V(final obs) at truncations, V(next obs) at the cut
         next_val[:-1] = val_buf[1:]
