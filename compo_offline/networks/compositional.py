@@ -24,6 +24,7 @@ from typing import Any, cast
 
 import torch
 from torch import nn
+from torch.autograd.function import once_differentiable
 
 from compo_offline.tasks import COMPOSITIONAL_CHAIN, ObservationLayout, observation_layout
 
@@ -121,11 +122,11 @@ class _SelectRows(torch.autograd.Function):
         ctx.index, ctx.inverse, ctx.inverse_has_end = inputs[1:]
 
     @staticmethod
+    @once_differentiable
     def backward(ctx: Any, grad: torch.Tensor) -> tuple[torch.Tensor | None, ...]:
         if ctx.inverse_has_end:
             grad = torch.cat([grad, grad.new_zeros(1, *grad.shape[1:])])
-        has_end = bool(ctx.index.shape[0] > ctx.inverse.shape[0])  # the forward's padding
-        return select_rows(grad, ctx.inverse, ctx.index, has_end), None, None, None
+        return grad.index_select(0, ctx.inverse), None, None, None
 
 
 def select_rows(
