@@ -569,6 +569,10 @@ def _positive(value: Any) -> bool:
     return value >= 1
 
 
+def _non_negative(value: Any) -> bool:
+    return value >= 0
+
+
 def _optional_positive(value: Any) -> bool:
     return value is None or value >= 1
 
@@ -613,19 +617,22 @@ _RANGES: Final[tuple[tuple[Callable[[Any], bool], str, tuple[str, ...]], ...]] =
         "algo.steps", "algo.n_critics", "behaviour.steps", "behaviour.batch_size",
         "behaviour.replay_size", "behaviour.update_every", "behaviour.steps_per_epoch",
         "behaviour.train_pi_iters", "behaviour.train_v_iters", "behaviour.success_window",
-        "behaviour.envs_per_task",
+        "behaviour.envs_per_task", "algo.n_action_samples", "algo.policy_delay",
     )),
+    (_non_negative, ">= 0 (0: the whole batch at once)", ("algo.conservative_chunk_rows",)),
     (_optional_positive, "null or >= 1", (
         "train.eval_every", "train.threads", "behaviour.threads",
     )),
     (_positive_real, "a finite number > 0", (
         "algo.learning_rate", "algo.actor_learning_rate", "algo.critic_learning_rate",
         "algo.adam_eps", "algo.max_weight", "behaviour.learning_rate", "behaviour.pi_lr",
-        "behaviour.vf_lr",
+        "behaviour.vf_lr", "algo.lam", "algo.initial_temperature", "algo.initial_alpha",
     )),
     (_non_negative_real, "a finite number >= 0", (
         "algo.weight_temp", "behaviour.alpha", "behaviour.start_steps", "behaviour.update_after",
-        "behaviour.target_kl", "behaviour.clip_ratio",
+        "behaviour.target_kl", "behaviour.clip_ratio", "algo.temp_learning_rate",
+        "algo.alpha_learning_rate", "algo.conservative_weight", "algo.alpha", "algo.target_noise",
+        "algo.target_noise_clip",
     )),
     (_open_unit, "strictly between 0 and 1", ("algo.expectile",)),
     (_half_open_unit, "> 0 and <= 1", ("algo.tau",)),
