@@ -82,6 +82,9 @@ DUMBBELL_TILT: Final = math.radians(58)  # about y: the fingers clear the top di
 # then about z, the approach turned from +x towards +y: the Panda's wrist reaches the tilt
 DUMBBELL_YAW: Final = math.radians(30)
 SHELF_PITCH: Final = math.radians(60)  # the hand towards the shelf, about x
+# carried this far above the shelf's floor (default 1.5 cm). The cup 8 mm: at 1.5 cm its rim
+# caught the shelf's bottom block edge on 3 of 10 IIWA seeds; at 8 mm on none (BENCHMARKS.md)
+SHELF_CLEARANCE: Final = {"Hollowbox": 0.008}
 DUMBBELL_SHELF_YAW: Final = math.radians(90)  # about z: the tilted wrist trails away from the shelf
 MAX_STEP: Final = 0.03  # metres of site motion asked for in one step, at most
 MAX_TURN: Final = 0.05  # radians of hand rotation asked for in one step, at most
@@ -205,7 +208,7 @@ def task_script(task: Task) -> TaskScript:
         elif task.object == "Dumbbell":
             carry_tilt = _turn(2, DUMBBELL_SHELF_YAW) @ _turn(1, -DUMBBELL_TILT)
         below = _reach_below(shape, grasp, carry_tilt @ grasp_tilt.T)
-        carry_z = shelf_floor + 0.015 + below
+        carry_z = shelf_floor + SHELF_CLEARANCE.get(task.object, 0.015) + below
         finish = (SHELF_POS[0], SHELF_POS[1] - 0.1, carry_z)
     elif take > 0:
         release = True
