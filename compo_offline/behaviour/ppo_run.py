@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import contextlib
 import copy
-import csv
 import json
 import math
 import pickle
@@ -57,7 +56,7 @@ from compo_offline.data.layout import task_dir
 from compo_offline.errors import UserError
 from compo_offline.io import FolderLock, atomic_write_text
 from compo_offline.networks.heads import FixedStdGaussian
-from compo_offline.runs import ppo_run_dir, resolve_device
+from compo_offline.runs import MetricsCSV, ppo_run_dir, resolve_device
 from compo_offline.tasks import ACTION_DIM, OBS_DIM, Task, task_set_label
 from compo_offline.threads import use_threads
 
@@ -176,6 +175,7 @@ class PPORun:
         self.epochs_done, self.steps, self.finished = 0, 0, False
         self.world_size = 1
         self._epoch_returns: dict[str, tuple[int, float]] = {}  # episodes, mean return
+        self._metrics: list[MetricsCSV] = []  # metrics.csv and task_metrics.csv (rank 0)
 
     def _settings(self) -> dict[str, Any]:
         behaviour = OmegaConf.to_container(self.behaviour, resolve=True)
@@ -358,7 +358,12 @@ class PPORun:
         if ranks.is_main:
             if self.record:
                 check_free_disk(self.dir, (self.epochs - self.epochs_done) * self.per_task * n)
-            self._trim_metrics()
+            # rows of epochs after the checkpoint are dropped: the resumed run redoes them
+            kept = self.epochs_done - 1
+            self._metrics = [
+                MetricsCSV(self.dir / name, keys, keep_through=kept)
+                for name, keys in ((METRICS, METRIC_KEYS), (TASK_METRICS, TASK_METRIC_KEYS))
+            ]
         k = self.envs_per_task
         pending: list[list[Episode]] = [[] for _ in mine]  # finished episodes of this epoch
         recorders = [Recorder(pending[i].append) for i in range(len(mine)) for _ in range(k)]
@@ -472,17 +477,6 @@ class PPORun:
         shown = parts if len(parts) <= 8 else [*parts[:8], f"... {len(parts) - 8} more"]
         return f"steps {self.steps} reached {reached}/{len(self.tasks)} | " + ", ".join(shown)
 
-    def _trim_metrics(self) -> None:
-        """Drop metrics rows of epochs after the checkpoint (redone on resume)."""
-        for name, keys in ((METRICS, METRIC_KEYS), (TASK_METRICS, TASK_METRIC_KEYS)):
-            path = self.dir / name
-            if not path.exists():
-                continue
-            with path.open() as f:
-                kept = [r for r in csv.DictReader(f) if int(r["epoch"]) < self.epochs_done]
-            lines = [",".join(keys)] + [",".join(r.get(k, "") for k in keys) for r in kept]
-            atomic_write_text(path, "\n".join(lines) + "\n")
-
     def _append_metrics(self, result: Epoch) -> None:
         returns = [r for c, r in self._epoch_returns.values() if c]
         successes = [s.success() for s in self.state.values() if s.outcomes]
@@ -502,28 +496,19 @@ class PPORun:
             "rollout_s": f"{result.rollout_s:.3f}",
             "update_s": f"{result.update_s:.3f}",
         }
-        _append_csv(self.dir / METRICS, METRIC_KEYS, [row])
-        rows = [
-            {
-                "epoch": result.index,
-                "steps": self.steps,
-                "task": name,
-                "episodes": count,
-                "mean_return": f"{mean:.4f}",
-                "success": f"{self.state[name].success():.4f}",
-            }
-            for (name, (count, mean)) in self._epoch_returns.items()
-        ]
-        _append_csv(self.dir / TASK_METRICS, TASK_METRIC_KEYS, rows)
-
-
-def _append_csv(path: Path, keys: tuple[str, ...], rows: list[dict[str, Any]]) -> None:
-    new = not path.exists()
-    with path.open("a") as f:
-        if new:
-            f.write(",".join(keys) + "\n")
-        for row in rows:
-            f.write(",".join(str(row[k]) for k in keys) + "\n")
+        metrics, task_metrics = self._metrics
+        metrics.append(row)
+        for name, (count, mean) in self._epoch_returns.items():
+            task_metrics.append(
+                {
+                    "epoch": result.index,
+                    "steps": self.steps,
+                    "task": name,
+                    "episodes": count,
+                    "mean_return": f"{mean:.4f}",
+                    "success": f"{self.state[name].success():.4f}",
+                }
+            )
 
 
 def _short_names(tasks: list[Task]) -> dict[str, str]:
