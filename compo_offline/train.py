@@ -35,7 +35,6 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from compo_offline.algos import TensorBatch, build_algorithm
-from compo_offline.allocator import reuse_freed_memory
 from compo_offline.config import differences, to_yaml
 from compo_offline.errors import UserError
 from compo_offline.io import FolderLock, atomic_write_text, write_errors_reported
@@ -329,7 +328,6 @@ def _train(
     _check_batch_memory(len(split.train) * opts.batch_per_task, opts)
     _prepare_run_dir(cfg, directory, split, resume)
     use_threads(opts.threads)
-    reuse_freed_memory()
     replay = load_tasks(
         cfg.data.root,
         cfg.dataset.name,

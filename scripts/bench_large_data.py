@@ -232,14 +232,12 @@ def measure_case(spec: dict[str, Any]) -> dict[str, Any]:
     import torch
 
     from compo_offline.algos import TensorBatch, build_algorithm
-    from compo_offline.allocator import reuse_freed_memory
     from compo_offline.config import compose
     from compo_offline.data import Sampler, load_tasks
     from compo_offline.data.sampler import TensorSampler
     from compo_offline.tasks import ACTION_DIM, OBS_DIM
 
     torch.set_num_threads(1)
-    reuse_freed_memory()  # as compo train does
     tasks = selection(spec["tasks"])
     baseline = memory()["VmRSS"]
     with open("/proc/self/clear_refs", "w", encoding="ascii") as f:

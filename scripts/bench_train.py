@@ -716,8 +716,6 @@ def report(
         f"# python {platform.python_version()}  torch {torch.__version__}  "
         f"numpy {np.__version__}  threads 1  {d3_words}"
     )
-    malloc = "reused (compo_offline.allocator)" if info["reuse_memory"] else "glibc defaults"
-    print(f"# ours: freed memory {malloc}; d3rlpy: glibc defaults")
     print(
         f"# data: {len(info['tasks'])} tasks × {args.rows_per_task:,} rows (seed {args.seed}), "
         f"{info['draw']}; load average at start {load}"
@@ -822,12 +820,6 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--device", default="cpu", help="torch device of our agents (d3rlpy: cpu)")
     parser.add_argument("--no-bf16", dest="bf16", action="store_false", help="fp32 steps only")
     parser.add_argument(
-        "--default-malloc",
-        dest="reuse_memory",
-        action="store_false",
-        help="ours without compo train's glibc malloc settings (compo_offline.allocator)",
-    )
-    parser.add_argument(
         "--force-bf16", action="store_true", help="time bf16 even where the device emulates it"
     )
     parser.add_argument("--d3rlpy-child", help=argparse.SUPPRESS)  # JSON spec, in the d3rlpy venv
@@ -844,12 +836,10 @@ def main(argv: Sequence[str] | None = None) -> None:
         d3rlpy_child(json.loads(args.d3rlpy_child))
         return
 
-    from compo_offline.allocator import reuse_freed_memory
     from compo_offline.config import compose
     from compo_offline.tasks import observation_layout
 
     torch.set_num_threads(1)
-    reused = reuse_freed_memory() if args.reuse_memory else False  # as compo train does
     started = time.perf_counter()
     load = os.getloadavg()
     layout = observation_layout(True)
@@ -913,7 +903,6 @@ def main(argv: Sequence[str] | None = None) -> None:
         "peak_fp32": peak["fp32"],
         "peak_bf16": peak["bf16"],
         "bf16_note": bf16_note,
-        "reuse_memory": reused,
         "reference_check": reference_check,
         "d3rlpy_note": "skipped" if anchored else "not run (no bc or iql asked)",
     }

@@ -39,7 +39,6 @@ import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from compo_offline.allocator import reuse_freed_memory
 from compo_offline.behaviour.distributed import Ranks, ranks_of_launch
 from compo_offline.behaviour.ppo import (
     Epoch,
@@ -337,7 +336,6 @@ class PPORun:
         from compo_offline.envs import VectorEnv
 
         use_threads(self.behaviour.threads)  # the env workers wait while the update runs
-        reuse_freed_memory()
         agent = MultiTaskPPO(
             self.behaviour, self.behaviour.network, OBS_DIM, ACTION_DIM, ranks.device, self.seed
         )
