@@ -4,8 +4,9 @@ The controller is composed from the task's elements (`task_script`):
 - object → grasp (`GRASPS`): Box between the fingers from above; Hollowbox from inside (the
   closed fingers go into the cup and open against its walls); Dumbbell's bar from the robot's
   side, the hand tilted 58° so the fingers pass under the top disc and that approach turned 30°
-  about the vertical (the Panda's wrist reaches the tilt only so); Plate: the rim pinched with
-  the hand tilted, which touches but does not lift it (see `GRASPS`: no Plate task is solved);
+  about the vertical (the Panda's wrist reaches the tilt only so); Plate: the disc's rim
+  pinched from the robot's side with the hand tilted 40°, where the disc turns in the fingers
+  until it lies along them (`HELD_TURN`), so it is carried tilted, and levelled for the shelf;
 - obstacle → route: over ObjectWall and ObjectDoor (the door's posts have no lintel) at a
   clearance height while the hand is on the robot's side of them; around the GoalWall's free
   end rather than over it, which Push (lifting ends its episode) and Shelf need, except the
@@ -77,11 +78,12 @@ POSITION_GAIN: Final = 4.0  # asked-for site motion per metre of position error
 ROTATION_GAIN: Final = 0.5  # asked-for rotation per radian of orientation error
 DAMPING: Final = 0.05  # damped least squares λ
 _DAMPING_6: Final = DAMPING**2 * np.eye(6)
-PLATE_TILT: Final = math.radians(60)  # about x
+PLATE_TILT: Final = math.radians(40)  # about x
 DUMBBELL_TILT: Final = math.radians(58)  # about y: the fingers clear the top disc from 54°
 # then about z, the approach turned from +x towards +y: the Panda's wrist reaches the tilt
 DUMBBELL_YAW: Final = math.radians(30)
 SHELF_PITCH: Final = math.radians(60)  # the hand towards the shelf, about x
+PLATE_SHELF_TILT: Final = math.radians(85)  # the Plate's carry into the shelf, about x
 # carried this far above the shelf's floor (default 1.5 cm). The cup 8 mm: at 1.5 cm its rim
 # caught the shelf's bottom block edge on 3 of 10 IIWA seeds; at 8 mm on none (BENCHMARKS.md)
 SHELF_CLEARANCE: Final = {"Hollowbox": 0.008}
@@ -92,6 +94,14 @@ FINGER_REACH: Final = 0.02  # how far the fingertips reach below the grip site
 ALIGNED: Final = math.radians(10)  # the hand's tilt error under which it may take the object
 HOVER: Final = 0.06  # height above the grasp point from which the gripper descends
 CLEARANCE: Final = 0.03  # margin over walls, rims and fixtures
+# how far short of closed (CLOSED_GAP) the fingers stop on the held object, at least. The
+# Plate's rim, pinched tilted, leaves the fingers 0.3 mm short of closed, so for it a closed
+# gripper at the grasp point counts as holding: if nothing is held, the lift leaves the object
+# behind, the grasp point falls out of reach, and the approach starts again
+# how far off the approach line the grip site may be to close (default 6 mm); the Jaco and
+# the Kinova3 stop ~1 cm short of the far Plate's rim, which the tilted pinch still holds
+AT_GRASP: Final = {"Plate": 0.012}
+HELD_GAP: Final = {"Hollowbox": 0.0008, "Plate": -0.001}
 LIFTED_OVER: Final = ("PickPlace", "Trashcan")  # the objectives whose route may pass over a wall
 
 
@@ -186,7 +196,8 @@ def task_script(task: Task) -> TaskScript:
     grasp, grasp_tilt = GRASPS[task.object]
     take = -1.0 if task.object == "Hollowbox" else 1.0
     carry_tilt = grasp_tilt
-    below = _reach_below(shape, grasp, np.eye(3))
+    held_turn = HELD_TURN.get(task.object, np.eye(3))
+    below = _reach_below(shape, grasp, held_turn)
     # what the carried object must clear: table 2's walls, the can, the GoalWall
     tops = [BIN2_POS["PickPlace"][2] + 0.1]
     if objective == "Trashcan":
@@ -198,7 +209,7 @@ def task_script(task: Task) -> TaskScript:
         finish = (bx, by, rest_z + 0.015)
     elif objective == "Push":
         bx, by, _ = BIN2_POS[objective]
-        carry_z = rest_z + 0.01
+        carry_z = TABLE_Z + below + 0.01
         finish = (bx, by, carry_z)
     elif objective == "Shelf":
         shelf_floor = SHELF_POS[2] + 0.145
@@ -207,7 +218,10 @@ def task_script(task: Task) -> TaskScript:
             carry_tilt = _turn(0, SHELF_PITCH)
         elif task.object == "Dumbbell":
             carry_tilt = _turn(2, DUMBBELL_SHELF_YAW) @ _turn(1, -DUMBBELL_TILT)
-        below = _reach_below(shape, grasp, carry_tilt @ grasp_tilt.T)
+        elif task.object == "Plate":
+            # the fingers level, towards the shelf: the disc along them goes in flat, as a tray
+            carry_tilt = _turn(0, PLATE_SHELF_TILT)
+        below = _reach_below(shape, grasp, carry_tilt @ grasp_tilt.T @ held_turn)
         carry_z = shelf_floor + SHELF_CLEARANCE.get(task.object, 0.015) + below
         finish = (SHELF_POS[0], SHELF_POS[1] - 0.1, carry_z)
     elif take > 0:
@@ -301,21 +315,26 @@ def _turn(axis: int, angle: float) -> np.ndarray:
 
 
 # Per object: the grip site's place on it (object frame) and the hand's tilt from upright.
-# Plate: no grasp found. Its 12 cm disc is twice the open fingers' 6.1 cm, its rim (1.4 cm)
-# thinner than the closed fingers' 1.5 cm gap, and its stem hides under the disc; the entry
-# below (the rim, pinched with the hand tilted) touches it but cannot lift it.
 GRASPS: Final[dict[str, tuple[tuple[float, float, float], np.ndarray]]] = {
     "Box": ((0.0, 0.0, 0.005), np.eye(3)),
     # from inside: the closed fingers go into the cup and open against its walls (the cup is
     # wider than the open fingers, and a wall too thin for the closed ones to press hard)
     "Hollowbox": ((0.0, 0.0, 0.03), np.eye(3)),
-    # the disc's rim, pinched from the robot's side: the hand tilted towards +y slides one finger
-    # under the disc, the other over it (the disc is wider than the open fingers)
-    "Plate": ((0.0, -0.035, 0.025), _turn(0, PLATE_TILT)),
+    # the disc's rim, pinched from the robot's side (−y): the hand tilted towards +y slides one
+    # finger under the disc, the other over it. The disc (12 cm) is wider than the open fingers
+    # (6.1 cm) and its rim (1.4 cm) about as thick as the closed fingers' gap, but across the
+    # tilted fingers it is thicker (1.4 / sin 50° = 1.8 cm). 40° is the tilt that the
+    # Jaco and the Kinova3 reach soonest at the table's far side (45°-60° took longer, and from
+    # the goal's side, +y, the Shelf's and the GoalWall's tasks meet the wrist)
+    "Plate": ((0.0, -0.035, 0.02), _turn(0, PLATE_TILT)),
     # the bar between the discs (which are wider than the open fingers), from the robot's side
     # with the hand tilted far enough for the fingers to pass under the top disc
     "Dumbbell": ((0.0, 0.0, -0.008), _turn(2, DUMBBELL_YAW) @ _turn(1, -DUMBBELL_TILT)),
 }
+
+# How an object turns in the fingers, from upright, once held: the pinched Plate turns until its
+# disc lies along the fingers (measured: 50° at a 40° hand tilt), so it reaches further below
+HELD_TURN: Final = {"Plate": _turn(0, PLATE_TILT - math.pi / 2)}
 
 
 def _angle(a: np.ndarray, b: np.ndarray) -> float:
@@ -416,9 +435,9 @@ def _act_one(script: TaskScript, row: np.ndarray, fields: dict[str, slice]) -> n
     approach = script.grasp_tilt @ DOWN
     depth = float(error @ approach)
     lateral = math.hypot(*(error - depth * approach))
-    at_grasp = lateral < 0.006 and abs(depth) < 0.012
+    at_grasp = lateral < AT_GRASP.get(script.task.object, 0.006) and abs(depth) < 0.012
     # the fingers stopped on something: short of closed (or, opening from inside, just off it)
-    lowest = CLOSED_GAP + (0.004 if script.take > 0 else 0.0008)
+    lowest = CLOSED_GAP + HELD_GAP.get(script.task.object, 0.004)
     something_held = lowest < gap < 2 * OPEN_FINGER - 0.008
     holding = math.hypot(*error) < 0.025 and something_held and finger_speed < 0.01
 

@@ -134,6 +134,20 @@ def test_upright_box_reaches_its_bottom() -> None:
     assert script.below == pytest.approx(0.03)
 
 
+def test_held_plate_is_carried_clear_of_the_table_without_ending_push() -> None:
+    """The pinched Plate hangs tilted: Push carries it higher, still under the lift limit."""
+    table_top, lift_limit = 0.82, 0.9  # composuite.md §4.2: Push ends when z_obj > 0.9
+    for robot in ("IIWA", "Jaco"):
+        upright = task_script(Task(robot, "Box", "None", "Push"))
+        plate = task_script(Task(robot, "Plate", "None", "Push"))
+        assert upright.carry_z - upright.below == pytest.approx(table_top + 0.01)
+        assert plate.carry_z - plate.below == pytest.approx(table_top + 0.01)
+        assert plate.below > 0.05 and plate.carry_z < lift_limit
+        # levelled for the shelf: the disc goes in nearly flat, its stem the lowest part
+        shelf = task_script(Task(robot, "Plate", "None", "Shelf"))
+        assert shelf.below < 0.03
+
+
 # One task per objective and per obstacle, and one per solved object (each 10/10 in the bench).
 COVERING = [
     "IIWA_Box_GoalWall_Push",
@@ -142,6 +156,7 @@ COVERING = [
     "IIWA_Hollowbox_None_PickPlace",
     "IIWA_Dumbbell_None_Trashcan",
     "Panda_Dumbbell_None_Shelf",
+    "Panda_Plate_None_Shelf",
 ]
 
 
