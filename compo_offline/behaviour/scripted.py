@@ -10,8 +10,8 @@ The controller is composed from the task's elements (`task_script`):
 - obstacle → route: over ObjectWall and ObjectDoor (the door's posts have no lintel) at a
   clearance height while the hand is on the robot's side of them; around the GoalWall's free
   end rather than over it, which Push (lifting ends its episode) and Shelf need, except the
-  Dumbbell for PickPlace and Trashcan: its side grasp trails the wrist ~10 cm, which meets
-  the wall on the way round, so it is lifted over the wall's top;
+  Dumbbell and the Plate for PickPlace and Trashcan: their tilted grasps trail the wrist
+  ~10 cm, which meets the wall on the way round, so they are lifted over the wall's top;
 - objective → finish: PickPlace lowers the object into table 2 and holds it there; Trashcan
   opens over the can (the Hollowbox, which does not come off the fingers, is lowered into it);
   Shelf carries the object at the opening's height, the hand tilted 60° towards the shelf so
@@ -103,6 +103,10 @@ CLEARANCE: Final = 0.03  # margin over walls, rims and fixtures
 AT_GRASP: Final = {"Plate": 0.012}
 HELD_GAP: Final = {"Hollowbox": 0.0008, "Plate": -0.001}
 LIFTED_OVER: Final = ("PickPlace", "Trashcan")  # the objectives whose route may pass over a wall
+# the objects held with the hand tilted (the Dumbbell's side grasp, the Plate's pinch), whose wrist
+# trails ~10 cm behind them: round the GoalWall's end it meets the wall (Plate Trashcan: 7 of 12
+# windows round it, 11 of 12 over it, BENCHMARKS.md)
+WRIST_TRAILING: Final = ("Dumbbell", "Plate")
 
 
 class ScriptedError(UserError):
@@ -234,8 +238,8 @@ def task_script(task: Task) -> TaskScript:
         cx, cy, cz = TRASHCAN_POS
         finish = (cx, cy, cz + 0.09)
     detour = over_wall_z = None
-    if task.obstacle == "GoalWall" and task.object == "Dumbbell" and objective in LIFTED_OVER:
-        # over the wall: around its end, the wrist trailing the side-held bar meets the wall
+    if task.obstacle == "GoalWall" and task.object in WRIST_TRAILING and objective in LIFTED_OVER:
+        # over the wall: around its end, the wrist trailing the tilted hand meets the wall
         over_wall_z = _wall_extent("GoalWall")[2] + CLEARANCE + below
     elif task.obstacle == "GoalWall":
         # low (Push, Shelf), the arm passes the wall's end only with the hand well beyond it
