@@ -62,6 +62,7 @@ StepResult = tuple[
 
 _CLOSE_GRACE_S: Final = 5.0  # time the workers get to close their envs before SIGTERM
 _REAP_S: Final = 1.0  # time a dying worker gets to report its exit code
+_WAIT_PIECE_S: Final = 1.0  # the reply timeout is counted in waits up to this long
 _START_S: Final = 60.0  # added to the build timeout: a fresh interpreter importing numpy, gymnasium
 
 
@@ -434,12 +435,20 @@ class VectorEnv:
         budget = None
         if self._timeout is not None and workers:
             budget = self._timeout * max(len(self._group(w)) for w in workers) + extra_s
-        deadline = None if budget is None else time.monotonic() + budget
+        # The budget is spent in short waits, each counted at most its own length: a process
+        # suspended for longer than the budget (SIGSTOP, a laptop's sleep) with its workers
+        # does not find it spent when it runs again.
+        piece = None if budget is None else min(_WAIT_PIECE_S, budget / 4)
+        waited = 0.0
         replies: dict[int, Any] = {}
         while len(replies) < len(workers):
             waiting = [obj for obj, w in owner.items() if w not in replies]
-            remaining = None if deadline is None else max(0.0, deadline - time.monotonic())
-            ready = wait(waiting, timeout=remaining)
+            start = time.monotonic()
+            ready = wait(waiting, timeout=piece)
+            if piece is not None:
+                waited += min(time.monotonic() - start, piece)
+            if not ready and budget is not None and waited < budget:
+                continue
             if not ready:
                 silent = [w for w in workers if w not in replies]
                 tasks = [t for w in silent for t in self._group(w)]

@@ -7,6 +7,7 @@ checked exactly; one `sim` test runs two real tasks through the default factory.
 from __future__ import annotations
 
 import gc
+import itertools
 import multiprocessing as mp
 import os
 import signal
@@ -31,8 +32,9 @@ class FakeEnv(gymnasium.Env[np.ndarray, np.ndarray]):
     """obs = [task index, step in episode, sum of the last action, a draw made at reset].
 
     `fault=(task name, kind, n)` misbehaves in that task: at its n-th step since construction
-    "raise", "exit" (os._exit(3)), "sleep" or "sigint" (Ctrl-C to the parent, then sleep); or
-    at construction "build" (raise) and "wide" (a 5-dim observation).
+    "raise", "exit" (os._exit(3)), "sleep" or "sigint" (Ctrl-C to the parent, then sleep), or
+    "slow" (replies after 0.5 s); or at construction "build" (raise) and "wide" (a 5-dim
+    observation).
     """
 
     observation_space = Box(-np.inf, np.inf, (4,), np.float32)
@@ -69,7 +71,7 @@ class FakeEnv(gymnasium.Env[np.ndarray, np.ndarray]):
                 os._exit(3)
             if kind == "sigint":
                 os.kill(os.getppid(), signal.SIGINT)  # spawned: the parent is the pool's process
-            time.sleep(30)
+            time.sleep(0.5 if kind == "slow" else 30)
         self.t += 1
         total = np.sum(action)
         done = self.t == self.length
@@ -336,6 +338,27 @@ def test_silent_worker_times_out() -> None:
         vec.step(np.zeros((2, ACTION_DIM)))
     assert time.monotonic() - start < 3
     assert_stopped(vec, pids)
+
+
+def test_a_suspended_pool_does_not_time_out_on_waking(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A process stopped longer than the timeout (SIGSTOP, a laptop's sleep) with its workers
+    finds its clock jumped on waking: the timeout counts only the waits it made while running."""
+    import compo_offline.envs.vector as vector
+
+    vec = VectorEnv(
+        TASKS[:2], env_fn=FakeEnv, env_kwargs={"fault": (TASKS[1], "slow", 1)}, timeout=2.0
+    )
+    vec.reset(seed=0)
+    readings = itertools.count()
+
+    def suspended_once() -> float:  # 100 s pass between the first reading and the next
+        return time.perf_counter() + (100.0 if next(readings) > 0 else 0.0)
+
+    monkeypatch.setattr(vector.time, "monotonic", suspended_once)
+    obs, *_ = vec.step(np.zeros((2, ACTION_DIM)))  # worker 1 replies after 0.5 s
+    monkeypatch.undo()
+    assert obs.shape == (2, 4)
+    vec.close()
 
 
 @pytest.fixture
