@@ -8,10 +8,12 @@ The controller is composed from the task's elements (`task_script`):
   pinched from the robot's side with the hand tilted 40°, where the disc turns in the fingers
   until it lies along them (`HELD_TURN`), so it is carried tilted, and levelled for the shelf;
 - obstacle → route: over ObjectWall and ObjectDoor (the door's posts have no lintel) at a
-  clearance height while the hand is on the robot's side of them; around the GoalWall's free
-  end rather than over it, which Push (lifting ends its episode) and Shelf need, except the
-  Dumbbell and the Plate for PickPlace and Trashcan: their tilted grasps trail the wrist
-  ~10 cm, which meets the wall on the way round, so they are lifted over the wall's top;
+  clearance height while the hand is on the robot's side of them (the Panda's hand leaning
+  back 12° there, so that its forearm, which trails the hand, clears the wall's top); around
+  the GoalWall's free end rather than over it, which Push (lifting ends its episode) and Shelf
+  need, except the Dumbbell and the Plate for PickPlace and Trashcan: their tilted grasps
+  trail the wrist ~10 cm, which meets the wall on the way round, so they are lifted over the
+  wall's top;
 - objective → finish: PickPlace lowers the object into table 2 and holds it there; Trashcan
   opens over the can (the Hollowbox, which does not come off the fingers, is lowered into it);
   Shelf carries the object at the opening's height, the hand tilted 60° towards the shelf so
@@ -102,6 +104,11 @@ CLEARANCE: Final = 0.03  # margin over walls, rims and fixtures
 # the Kinova3 stop ~1 cm short of the far Plate's rim, which the tilted pinch still holds
 AT_GRASP: Final = {"Plate": 0.012}
 HELD_GAP: Final = {"Hollowbox": 0.0008, "Plate": -0.001}
+# The Panda's forearm (link 5) sits ~9 cm behind its hand, towards the robot: reaching down
+# behind an object wall or door, it met the wall's top. The hand leans back about y (its wrist
+# towards +x), which takes the forearm past the wall (Panda Box and Hollowbox with either: 4 →
+# 16 of 16 tasks at 3 seeds; 20° and 30° leaned too far, and the other arms fail leaned)
+WALL_LEAN: Final = {"Panda": math.radians(12)}
 LIFTED_OVER: Final = ("PickPlace", "Trashcan")  # the objectives whose route may pass over a wall
 # the objects held with the hand tilted (the Dumbbell's side grasp, the Plate's pinch), whose wrist
 # trails ~10 cm behind them: round the GoalWall's end it meets the wall (Plate Trashcan: 7 of 12
@@ -198,6 +205,8 @@ def task_script(task: Task) -> TaskScript:
     rest_z = TABLE_Z - shape.bottom  # the object origin's height on a table
     objective = task.objective
     grasp, grasp_tilt = GRASPS[task.object]
+    if task.obstacle in ("ObjectWall", "ObjectDoor") and task.object in ("Box", "Hollowbox"):
+        grasp_tilt = _turn(1, WALL_LEAN.get(task.robot, 0.0)) @ grasp_tilt
     take = -1.0 if task.object == "Hollowbox" else 1.0
     carry_tilt = grasp_tilt
     held_turn = HELD_TURN.get(task.object, np.eye(3))

@@ -129,6 +129,17 @@ def test_dumbbell_enters_the_shelf_wrist_last() -> None:
         assert (script.carry_tilt @ script.grasp_tilt.T)[2] == pytest.approx([0, 0, 1])
 
 
+def test_only_the_panda_leans_behind_object_walls() -> None:
+    """Behind an object wall or door the Panda's hand leans back (wrist towards +x), upright
+    for the other arms and without a wall."""
+    for robot in ("IIWA", "Jaco", "Kinova3", "Panda"):
+        for obstacle in ("None", "ObjectWall", "ObjectDoor"):
+            script = task_script(Task(robot, "Box", obstacle, "PickPlace"))
+            wrist = -(script.grasp_tilt @ np.array([0.0, 0.0, -1.0]))  # from the site
+            leans = robot == "Panda" and obstacle != "None"
+            assert wrist[0] == pytest.approx(np.sin(np.radians(12)) if leans else 0.0)
+
+
 def test_upright_box_reaches_its_bottom() -> None:
     script = task_script(Task.parse("IIWA_Box_None_PickPlace"))
     assert script.below == pytest.approx(0.03)
@@ -157,6 +168,7 @@ COVERING = [
     "IIWA_Dumbbell_None_Trashcan",
     "Panda_Dumbbell_None_Shelf",
     "Panda_Plate_None_Shelf",
+    "Panda_Hollowbox_ObjectWall_PickPlace",
 ]
 
 
