@@ -190,12 +190,31 @@ def _wall_extent(obstacle: str) -> tuple[float, float, float]:
     return px, math.inf, top
 
 
-def _reach_below(shape: ElementShape, grasp: tuple[float, float, float], turn: np.ndarray) -> float:
-    """How far the object, turned by `turn` about the point `grasp`, reaches below its origin
-    (the lowest corner of its bounding box)."""
-    hr = shape.horizontal_radius
-    corners = np.array(list(itertools.product((-hr, hr), (-hr, hr), (shape.bottom, shape.top))))
-    turned = (np.vstack([np.zeros(3), corners]) - grasp) @ turn.T
+def _reach_below(
+    shape: ElementShape, grasp: tuple[float, float, float], turn: np.ndarray, exact: bool = False
+) -> float:
+    """How far the object, turned by `turn` about the point `grasp`, reaches below its origin:
+    the lowest corner of its bounding box, or (`exact`) of its geoms' corners and rims."""
+    if exact:
+        points = []
+        for geom in shape.geoms:
+            centre = np.array(geom.pos, dtype=float)
+            if geom.kind == "box":
+                signs = np.array(list(itertools.product((-1, 1), repeat=3)))
+                points.append(centre + signs * np.array(geom.size))
+            else:  # a cylinder along z: its two rims, every 5°
+                angle = np.radians(np.arange(0, 360, 5))
+                radius, half = geom.size
+                for dz in (-half, half):
+                    rim = np.stack(
+                        [radius * np.cos(angle), radius * np.sin(angle), np.full_like(angle, dz)], 1
+                    )
+                    points.append(centre + rim)
+        outline = np.vstack(points)
+    else:
+        hr = shape.horizontal_radius
+        outline = np.array(list(itertools.product((-hr, hr), (-hr, hr), (shape.bottom, shape.top))))
+    turned = (np.vstack([np.zeros(3), outline]) - grasp) @ turn.T
     return float(turned[0, 2] - turned[1:, 2].min())
 
 
@@ -210,7 +229,8 @@ def task_script(task: Task) -> TaskScript:
     take = -1.0 if task.object == "Hollowbox" else 1.0
     carry_tilt = grasp_tilt
     held_turn = HELD_TURN.get(task.object, np.eye(3))
-    below = _reach_below(shape, grasp, held_turn)
+    exact = task.object in HELD_TURN  # held turned: the bounding box would overstate its reach
+    below = _reach_below(shape, grasp, held_turn, exact)
     # what the carried object must clear: table 2's walls, the can, the GoalWall
     tops = [BIN2_POS["PickPlace"][2] + 0.1]
     if objective == "Trashcan":
@@ -234,7 +254,7 @@ def task_script(task: Task) -> TaskScript:
         elif task.object == "Plate":
             # the fingers level, towards the shelf: the disc along them goes in flat, as a tray
             carry_tilt = _turn(0, PLATE_SHELF_TILT)
-        below = _reach_below(shape, grasp, carry_tilt @ grasp_tilt.T @ held_turn)
+        below = _reach_below(shape, grasp, carry_tilt @ grasp_tilt.T @ held_turn, exact)
         carry_z = shelf_floor + SHELF_CLEARANCE.get(task.object, 0.015) + below
         finish = (SHELF_POS[0], SHELF_POS[1] - 0.1, carry_z)
     elif take > 0:

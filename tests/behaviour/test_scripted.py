@@ -153,7 +153,13 @@ def test_held_plate_is_carried_clear_of_the_table_without_ending_push() -> None:
         plate = task_script(Task(robot, "Plate", "None", "Push"))
         assert upright.carry_z - upright.below == pytest.approx(table_top + 0.01)
         assert plate.carry_z - plate.below == pytest.approx(table_top + 0.01)
-        assert plate.below > 0.05 and plate.carry_z < lift_limit
+        # held turned 50° about x (far side down), the lowest point is the disc's far rim,
+        # bottom face: z' = y·sin(−50°) + z·cos(−50°) about the grasp point (0, −0.035, 0.02)
+        a = np.radians(-50)
+        origin = 0.035 * np.sin(a) - 0.02 * np.cos(a)
+        rim = 0.095 * np.sin(a) - 0.007 * np.cos(a)  # the rim at y 0.06, the face at z 0.013
+        assert plate.below == pytest.approx(origin - rim)  # 3.76 cm, not the bounding box's 5.9
+        assert plate.carry_z < lift_limit - 0.03
         # levelled for the shelf: the disc goes in nearly flat, its stem the lowest part
         shelf = task_script(Task(robot, "Plate", "None", "Shelf"))
         assert shelf.below < 0.03
