@@ -96,13 +96,14 @@ FINGER_REACH: Final = 0.02  # how far the fingertips reach below the grip site
 ALIGNED: Final = math.radians(10)  # the hand's tilt error under which it may take the object
 HOVER: Final = 0.06  # height above the grasp point from which the gripper descends
 CLEARANCE: Final = 0.03  # margin over walls, rims and fixtures
-# how far short of closed (CLOSED_GAP) the fingers stop on the held object, at least. The
-# Plate's rim, pinched tilted, leaves the fingers 0.3 mm short of closed, so for it a closed
-# gripper at the grasp point counts as holding: if nothing is held, the lift leaves the object
-# behind, the grasp point falls out of reach, and the approach starts again
 # how far off the approach line the grip site may be to close (default 6 mm); the Jaco and
 # the Kinova3 stop ~1 cm short of the far Plate's rim, which the tilted pinch still holds
 AT_GRASP: Final = {"Plate": 0.012}
+# how far short of closed (CLOSED_GAP) the fingers stop on the held object, at least (default
+# 4 mm; the cup, opened from inside, 0.8 mm). The Plate's rim leaves the fingers 0.3 mm short of
+# closed, so for it a closed gripper at the grasp point counts as holding: if nothing is held,
+# the lift leaves the object behind, the grasp point falls out of reach, and the approach
+# starts again
 HELD_GAP: Final = {"Hollowbox": 0.0008, "Plate": -0.001}
 # The Panda's forearm (link 5) sits ~9 cm behind its hand, towards the robot: reaching down
 # behind an object wall or door, it met the wall's top. The hand leans back about y (its wrist
@@ -355,10 +356,10 @@ GRASPS: Final[dict[str, tuple[tuple[float, float, float], np.ndarray]]] = {
     "Hollowbox": ((0.0, 0.0, 0.03), np.eye(3)),
     # the disc's rim, pinched from the robot's side (−y): the hand tilted towards +y slides one
     # finger under the disc, the other over it. The disc (12 cm) is wider than the open fingers
-    # (6.1 cm) and its rim (1.4 cm) about as thick as the closed fingers' gap, but across the
-    # tilted fingers it is thicker (1.4 / sin 50° = 1.8 cm). 40° is the tilt that the
-    # Jaco and the Kinova3 reach soonest at the table's far side (45°-60° took longer, and from
-    # the goal's side, +y, the Shelf's and the GoalWall's tasks meet the wrist)
+    # (6.1 cm) and its rim (1.4 cm) about as thick as the closed fingers' gap; pinched, it turns
+    # until it lies across the fingers (`HELD_TURN`) and is held nearly closed (`HELD_GAP`).
+    # 40° did best on the four arms' no-obstacle PickPlace (35°-60° tried); from the goal's side
+    # (+y) the wrist meets the shelf and the GoalWall (BENCHMARKS.md)
     "Plate": ((0.0, -0.035, 0.02), _turn(0, PLATE_TILT)),
     # the bar between the discs (which are wider than the open fingers), from the robot's side
     # with the hand tilted far enough for the fingers to pass under the top disc

@@ -12,6 +12,7 @@ import multiprocessing as mp
 import os
 import signal
 import time
+import types
 from collections.abc import Callable, Iterator
 from typing import Any
 
@@ -354,7 +355,8 @@ def test_a_suspended_pool_does_not_time_out_on_waking(monkeypatch: pytest.Monkey
     def suspended_once() -> float:  # 100 s pass between the first reading and the next
         return time.perf_counter() + (100.0 if next(readings) > 0 else 0.0)
 
-    monkeypatch.setattr(vector.time, "monotonic", suspended_once)
+    # the pool's clock only, not the process's time module
+    monkeypatch.setattr(vector, "time", types.SimpleNamespace(monotonic=suspended_once))
     obs, *_ = vec.step(np.zeros((2, ACTION_DIM)))  # worker 1 replies after 0.5 s
     monkeypatch.undo()
     assert obs.shape == (2, 4)
