@@ -4,7 +4,10 @@ The controller is composed from the task's elements (`task_script`):
 - object → grasp (`GRASPS`): Box between the fingers from above; Hollowbox from inside (the
   closed fingers go into the cup and open against its walls); Dumbbell's bar from the robot's
   side, the hand tilted 58° so the fingers pass under the top disc and that approach turned 30°
-  about the vertical (the Panda's wrist reaches the tilt only so); Plate: the disc's rim
+  about the vertical (the Panda's wrist reaches the tilt only so), or, with an obstacle and
+  for every objective but the Shelf, the Dumbbell pushed over first (the closed hand against
+  its top disc, along +y) and its lying bar taken from above between the discs, the hand
+  upright and turned across the bar (`TOPPLED_OBJECTIVES`); Plate: the disc's rim
   pinched from the robot's side with the hand tilted 40°, where the disc turns in the fingers
   until it lies along them (`HELD_TURN`), so it is carried tilted, and levelled for the shelf;
 - obstacle → route: over ObjectWall and ObjectDoor (the door's posts have no lintel) at a
@@ -13,7 +16,7 @@ The controller is composed from the task's elements (`task_script`):
   the GoalWall's free end rather than over it, which Push (lifting ends its episode) and Shelf
   need, except the Dumbbell and the Plate for PickPlace and Trashcan: their tilted grasps
   trail the wrist ~10 cm, which meets the wall on the way round, so they are lifted over the
-  wall's top;
+  wall's top (the toppled Dumbbell too: round the end it did no better);
 - objective → finish: PickPlace lowers the object into table 2 and holds it there; Trashcan
   opens over the can (the Hollowbox, which does not come off the fingers, is lowered into it);
   Shelf carries the object at the opening's height, the hand tilted 60° towards the shelf so
@@ -21,9 +24,9 @@ The controller is composed from the task's elements (`task_script`):
   about the vertical until it points into the shelf, the wrist trailing away from the block);
   Push carries it 1 cm over the table to the marker.
 
-It keeps no state between steps: the phase (reach, close, carry, finish) is decided from the
-observation alone, so an env that the pool resets in the same step needs nothing reset here,
-and a grasp that slips is simply tried again. The only state is the noise generator.
+It keeps no state between steps: the phase (push over, reach, close, carry, finish) is decided
+from the observation alone, so an env that the pool resets in the same step needs nothing reset
+here, and a grasp that slips is simply tried again. The only state is the noise generator.
 
 What it reads: from the observation, the object's position and orientation, the grip site's
 position, the finger positions (`robot0_gripper_qpos`) and the left finger's velocity, and the
@@ -115,6 +118,25 @@ LIFTED_OVER: Final = ("PickPlace", "Trashcan")  # the objectives whose route may
 # trails ~10 cm behind them: round the GoalWall's end it meets the wall (Plate Trashcan: 7 of 12
 # windows round it, 11 of 12 over it, BENCHMARKS.md)
 WRIST_TRAILING: Final = ("Dumbbell", "Plate")
+# Behind an object wall or door the Dumbbell's side grasp has its wrist where the wall is, and
+# round or over the GoalWall it trails into the wall or takes too long. With an obstacle the
+# upright Dumbbell is pushed over first (its top disc, along +y) and its bar, lying, taken from
+# above between the discs, the hand upright and turned across the bar, as the Box. Not for the
+# Shelf: the upright hand's wrist meets the shelf's top block, and the side grasp turns to it
+TOPPLED_OBJECTIVES: Final = ("PickPlace", "Push", "Trashcan")
+DUMBBELL_TOP: Final = 0.045  # the top disc's centre above the Dumbbell's origin (object frame)
+PUSH: Final = (0.0, 1.0, 0.0)  # the push's direction
+# the hand turned about the vertical for the push, so that it is turned across the bar that
+# the push lays along +y before it comes to take it (the arms turn the hand ~0.006 rad a step)
+TOPPLE_YAW: Final = math.radians(90)
+# the closed fingers' site beside the top disc's rim, this far back from its centre and this
+# far above it, so that the fingertips (FINGER_REACH below the site) press on the disc's edge
+PUSH_BACK: Final = 0.075
+PUSH_HEIGHT: Final = 0.01
+PUSH_TO: Final = 0.03  # the site pushes until this far past the top disc's centre
+LYING: Final = 0.35  # |the bar axis' z| under which the Dumbbell lies (it falls past ~0.75)
+UPRIGHT: Final = 0.75
+LYING_GRASP: Final = 0.005  # the grip site above the lying bar's axis
 
 
 class ScriptedError(UserError):
@@ -129,6 +151,8 @@ class TaskScript:
     along the approach axis of `grasp_tilt` (the fingers' direction); `below`
     how far the held object reaches below its origin; `carry_z` the object origin's height for
     moving to the goal; `finish` the object origin's target; `release` whether to open there.
+    With `topple`, `grasp` is the grip site's offset from the lying Dumbbell's origin in world
+    axes, and the two tilts are those for a bar along y, turned at each step to the bar's yaw.
     """
 
     task: Task
@@ -143,6 +167,7 @@ class TaskScript:
     wall_detour_x: float | None  # GoalWall: pass the wall with the object origin at this x
     over_z: float | None  # ObjectWall, ObjectDoor: the grip site's height for reaching over it
     over_wall_z: float | None  # GoalWall crossed over: the carry height until the wall is behind
+    topple: bool  # the Dumbbell pushed over first, then taken lying
 
     def done(self, obj: np.ndarray) -> bool:
         """Whether the object is where the objective wants it (the env then pays reward 1)."""
@@ -224,13 +249,20 @@ def task_script(task: Task) -> TaskScript:
     shape = OBJECTS[task.object]
     rest_z = TABLE_Z - shape.bottom  # the object origin's height on a table
     objective = task.objective
+    topple = (
+        task.object == "Dumbbell" and task.obstacle != "None" and objective in TOPPLED_OBJECTIVES
+    )
     grasp, grasp_tilt = GRASPS[task.object]
-    if task.obstacle in ("ObjectWall", "ObjectDoor") and task.object in ("Box", "Hollowbox"):
+    if topple:
+        grasp, grasp_tilt = (0.0, 0.0, LYING_GRASP), _turn(2, TOPPLE_YAW)
+    upright_hand = topple or task.object in ("Box", "Hollowbox")
+    if task.obstacle in ("ObjectWall", "ObjectDoor") and upright_hand:
         grasp_tilt = _turn(1, WALL_LEAN.get(task.robot, 0.0)) @ grasp_tilt
     take = -1.0 if task.object == "Hollowbox" else 1.0
     carry_tilt = grasp_tilt
-    held_turn = HELD_TURN.get(task.object, np.eye(3))
-    exact = task.object in HELD_TURN  # held turned: the bounding box would overstate its reach
+    # the lying Dumbbell's bar along y, as the push leaves it
+    held_turn = _turn(0, math.pi / 2) if topple else HELD_TURN.get(task.object, np.eye(3))
+    exact = topple or task.object in HELD_TURN  # turned: the bounding box overstates its reach
     below = _reach_below(shape, grasp, held_turn, exact)
     # what the carried object must clear: table 2's walls, the can, the GoalWall
     tops = [BIN2_POS["PickPlace"][2] + 0.1]
@@ -248,7 +280,7 @@ def task_script(task: Task) -> TaskScript:
     elif objective == "Shelf":
         shelf_floor = SHELF_POS[2] + 0.145
         # an upright hand's wrist would hit the shelf's top block: tilt it towards the shelf
-        if task.object in ("Box", "Hollowbox"):
+        if upright_hand:
             carry_tilt = _turn(0, SHELF_PITCH)
         elif task.object == "Dumbbell":
             carry_tilt = _turn(2, DUMBBELL_SHELF_YAW) @ _turn(1, -DUMBBELL_TILT)
@@ -296,6 +328,7 @@ def task_script(task: Task) -> TaskScript:
         detour,
         over_z,
         over_wall_z,
+        topple,
     )
 
 
@@ -464,9 +497,22 @@ def _act_one(script: TaskScript, row: np.ndarray, fields: dict[str, slice]) -> n
     fingers = row[fields["robot0_gripper_qpos"]]
     finger, gap = float(fingers[0]), float(fingers[0] - fingers[1])
     finger_speed = abs(float(row[fields["robot0_gripper_qvel"]][0]))
-    grasp_point = obj + _quat_matrix(row[fields["obj_quat"]]) @ np.array(script.grasp)
+    rotation = _quat_matrix(row[fields["obj_quat"]])
+    grasp_tilt, carry_tilt = script.grasp_tilt, script.carry_tilt
+    if script.topple:
+        bar = rotation[:, 2]
+        if abs(bar[2]) > LYING and not script.done(obj):
+            target = _topple_target(script, obj, rotation, site)
+            return _action(jac, site_rotation, site, target, grasp_tilt, 1.0)
+        across = _turn(2, across_bar(site_rotation, bar))
+        grasp_point = obj + np.array(script.grasp)
+        # the script's tilts are for a bar along PUSH: turned to the bar as it lies
+        grasp_tilt = grasp_tilt @ _turn(2, -TOPPLE_YAW) @ across
+        carry_tilt = carry_tilt @ _turn(2, -TOPPLE_YAW) @ across
+    else:
+        grasp_point = obj + rotation @ np.array(script.grasp)
     error = grasp_point - site
-    approach = script.grasp_tilt @ DOWN
+    approach = grasp_tilt @ DOWN
     depth = float(error @ approach)
     lateral = math.hypot(*(error - depth * approach))
     at_grasp = lateral < AT_GRASP.get(script.task.object, 0.006) and abs(depth) < 0.012
@@ -475,9 +521,9 @@ def _act_one(script: TaskScript, row: np.ndarray, fields: dict[str, slice]) -> n
     something_held = lowest < gap < 2 * OPEN_FINGER - 0.008
     holding = math.hypot(*error) < 0.025 and something_held and finger_speed < 0.01
 
-    take, tilt = script.take, script.grasp_tilt
+    take, tilt = script.take, grasp_tilt
     if script.done(obj):
-        tilt = script.carry_tilt
+        tilt = carry_tilt
         if script.release:
             target, grip = site + np.array([0.0, 0.0, 0.05]), -take
         else:
@@ -485,7 +531,7 @@ def _act_one(script: TaskScript, row: np.ndarray, fields: dict[str, slice]) -> n
     elif holding:
         goal = script.carry_target(obj)
         target, grip = site + (goal - obj), take
-        tilt = script.carry_tilt
+        tilt = carry_tilt
         if script.release and math.dist(script.finish, obj) < 0.015:
             grip = -take
     elif at_grasp:
@@ -499,15 +545,63 @@ def _act_one(script: TaskScript, row: np.ndarray, fields: dict[str, slice]) -> n
             # on the approach line, or near it: along it, straightening on the way
             target = grasp_point if lateral < 0.006 else grasp_point - depth * approach
         else:
-            target = hover
-            if site[2] < hover[2] - 0.01 and lateral > 0.02:
-                target = np.array([site[0], site[1], hover[2]])  # up first, then across
-            if script.over_z is not None and site[0] < _wall_extent(script.task.obstacle)[0] + 0.04:
-                # still on the robot's side of the wall: over its top first
-                target[2] = max(target[2], script.over_z)
-                if site[2] < script.over_z - 0.03:
-                    target[:2] = site[:2] + 0.2 * (target[:2] - site[:2])
+            target = _route(script, site, hover, lateral)
+    return _action(jac, site_rotation, site, target, tilt, grip)
+
+
+def across_bar(site_rotation: np.ndarray, bar: np.ndarray) -> float:
+    """The hand's turn about the vertical (from upright, radians) that closes the fingers across
+    a lying bar (its axis `bar`): of the two, half a turn apart, the one nearer the hand's now
+    (a turn of nearly half a turn is asked for at almost no speed)."""
+    hand = site_rotation @ SITE_ROTATION.T
+    hand_yaw = math.atan2(hand[1, 0], hand[0, 0])
+    return hand_yaw + math.remainder(math.atan2(bar[1], bar[0]) - hand_yaw, math.pi)
+
+
+def _action(
+    jac: np.ndarray,
+    site_rotation: np.ndarray,
+    site: np.ndarray,
+    target: np.ndarray,
+    tilt: np.ndarray,
+    grip: float,
+) -> np.ndarray:
     action = np.zeros(ACTION_DIM)
     action[:7] = joint_action(jac, site_rotation, site, target, tilt @ SITE_ROTATION)
     action[7] = grip
     return action
+
+
+def _route(script: TaskScript, site: np.ndarray, hover: np.ndarray, lateral: float) -> np.ndarray:
+    """Towards `hover` (a point `lateral` away across): up first, and over an object wall."""
+    target = hover.copy()
+    if site[2] < hover[2] - 0.01 and lateral > 0.02:
+        target = np.array([site[0], site[1], hover[2]])  # up first, then across
+    if script.over_z is not None and site[0] < _wall_extent(script.task.obstacle)[0] + 0.04:
+        # still on the robot's side of the wall: over its top first
+        target[2] = max(target[2], script.over_z)
+        if site[2] < script.over_z - 0.03:
+            target[:2] = site[:2] + 0.2 * (target[:2] - site[:2])
+    return target
+
+
+def _topple_target(
+    script: TaskScript, obj: np.ndarray, rotation: np.ndarray, site: np.ndarray
+) -> np.ndarray:
+    """Where the closed hand goes to push the upright Dumbbell over: beside its top disc, then
+    along `PUSH`; once it is falling, up out of its way."""
+    up = math.copysign(1.0, rotation[2, 2])  # the Dumbbell is the same either way up
+    top = obj + rotation @ np.array([0.0, 0.0, up * DUMBBELL_TOP])
+    push = np.array(PUSH)
+    push_from = top - PUSH_BACK * push + np.array([0.0, 0.0, PUSH_HEIGHT])
+    if abs(rotation[2, 2]) < UPRIGHT:
+        return np.array([site[0], site[1], top[2] + HOVER])
+    off = site - push_from
+    along = float(off @ push)
+    across = math.hypot(*(off[:2] - along * push[:2]))
+    if across < 0.015 and abs(off[2]) < 0.015 and -0.02 < along < PUSH_BACK + PUSH_TO:
+        return push_from + (PUSH_BACK + PUSH_TO) * push
+    lateral = math.hypot(off[0], off[1])
+    if lateral < 0.01 and -0.01 < off[2] < HOVER + 0.01:
+        return push_from  # down beside the disc
+    return _route(script, site, push_from + np.array([0.0, 0.0, HOVER]), lateral)

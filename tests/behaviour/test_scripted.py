@@ -9,8 +9,12 @@ import numpy as np
 import pytest
 
 from compo_offline.behaviour.scripted import (
+    SITE_ROTATION,
     ScriptedError,
     ScriptedExpert,
+    _topple_target,
+    _turn,
+    across_bar,
     site_jacobian,
     task_script,
 )
@@ -163,6 +167,63 @@ def test_held_plate_is_carried_clear_of_the_table_without_ending_push() -> None:
         # levelled for the shelf: the disc goes in nearly flat, its stem the lowest part
         shelf = task_script(Task(robot, "Plate", "None", "Shelf"))
         assert shelf.below < 0.03
+
+
+def test_dumbbell_is_pushed_over_with_an_obstacle_except_for_the_shelf() -> None:
+    """Toppled, the Dumbbell lies on its discs' rims (radius 4.5 cm) with its bar along y, and
+    the upright hand is turned a quarter turn so that its fingers close across the bar (x)."""
+    table_top, lift_limit = 0.82, 0.9
+    for task in all_tasks():
+        if task.object != "Dumbbell":
+            continue
+        script = task_script(task)
+        assert script.topple == (task.obstacle != "None" and task.objective != "Shelf")
+        if not script.topple:
+            continue
+        assert script.below == pytest.approx(0.045)
+        closing = script.grasp_tilt @ SITE_ROTATION[:, 0]  # the fingers close along site x
+        assert abs(closing[1]) < 1e-12 and abs(closing[0]) > 0.97
+        if task.objective == "Push":
+            assert script.carry_z - script.below == pytest.approx(table_top + 0.01)
+            assert script.carry_z < lift_limit - 0.02
+
+
+def test_topple_pushes_the_top_disc_along_y() -> None:
+    """The push's waypoints on hand-built states: beside the top disc (7.5 cm towards −y, 1 cm
+    above its centre), then 3 cm past it; a falling Dumbbell is left alone."""
+    script = task_script(Task.parse("IIWA_Dumbbell_GoalWall_PickPlace"))
+    obj = np.array([0.1, -0.3, 0.872])
+    top = obj + np.array([0.0, 0.0, 0.045])
+    beside = top + np.array([0.0, -0.075, 0.01])
+    above = beside + np.array([0.0, 0.0, 0.06])
+    upright, upside_down = np.eye(3), _turn(0, np.pi)
+    for rotation in (upright, upside_down):
+        far = np.array([0.0, -0.1, above[2] + 0.005])
+        assert _topple_target(script, obj, rotation, far) == pytest.approx(above)
+        near = beside + np.array([0.003, 0.0, 0.03])
+        assert _topple_target(script, obj, rotation, near) == pytest.approx(beside)
+        pushing = beside + np.array([0.0, 0.02, 0.0])
+        assert _topple_target(script, obj, rotation, pushing) == pytest.approx(
+            top + np.array([0, 0.03, 0.01])
+        )
+    falling = _turn(0, np.radians(-50))
+    site = np.array([0.1, -0.28, 0.93])
+    top_z = obj[2] + 0.045 * np.cos(np.radians(50))
+    assert _topple_target(script, obj, falling, site) == pytest.approx([0.1, -0.28, top_z + 0.06])
+
+
+def test_the_hand_turns_across_the_bar_the_shorter_way() -> None:
+    """Of the two hand turns that close the fingers across a lying bar, the nearer one."""
+    for hand_deg, bar_deg, expected_deg in (
+        (80, 100, 100),
+        (80, -80, 100),
+        (-60, 0, 0),
+        (0, 10, 10),
+    ):
+        hand = _turn(2, np.radians(hand_deg)) @ SITE_ROTATION
+        bar_yaw = np.radians(bar_deg)
+        bar = np.array([np.cos(bar_yaw), np.sin(bar_yaw), 0.0])
+        assert np.degrees(across_bar(hand, bar)) == pytest.approx(expected_deg)
 
 
 # One task per objective and per obstacle, and one per solved object (each 10/10 in the bench).
