@@ -133,6 +133,9 @@ TOPPLE_YAW: Final = math.radians(90)
 # far above it, so that the fingertips (FINGER_REACH below the site) press on the disc's edge
 PUSH_BACK: Final = 0.075
 PUSH_HEIGHT: Final = 0.01
+# how far from the push's line the hand may stray, across it (in height 1.5 cm) and still push:
+# at 1.5 cm the Panda's hand, lagging, left the push and the Dumbbell fell back upright
+PUSH_ACROSS: Final = 0.025
 PUSH_TO: Final = 0.03  # the site pushes until this far past the top disc's centre
 LYING: Final = 0.35  # |the bar axis' z| under which the Dumbbell lies (it falls past ~0.75)
 UPRIGHT: Final = 0.75
@@ -599,7 +602,7 @@ def _topple_target(
     off = site - push_from
     along = float(off @ push)
     across = math.hypot(*(off[:2] - along * push[:2]))
-    if across < 0.015 and abs(off[2]) < 0.015 and -0.02 < along < PUSH_BACK + PUSH_TO:
+    if across < PUSH_ACROSS and abs(off[2]) < 0.015 and -0.02 < along < PUSH_BACK + PUSH_TO:
         return push_from + (PUSH_BACK + PUSH_TO) * push
     lateral = math.hypot(off[0], off[1])
     if lateral < 0.01 and -0.01 < off[2] < HOVER + 0.01:
