@@ -236,6 +236,8 @@ COVERING = [
     "Panda_Dumbbell_None_Shelf",
     "Panda_Plate_None_Shelf",
     "Panda_Hollowbox_ObjectWall_PickPlace",
+    "IIWA_Dumbbell_ObjectWall_PickPlace",  # pushed over, then taken lying
+    "Jaco_Dumbbell_ObjectDoor_Push",
 ]
 
 
