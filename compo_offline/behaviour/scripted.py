@@ -84,6 +84,9 @@ ROTATION_GAIN: Final = 0.5  # asked-for rotation per radian of orientation error
 DAMPING: Final = 0.05  # damped least squares λ
 _DAMPING_6: Final = DAMPING**2 * np.eye(6)
 PLATE_TILT: Final = math.radians(40)  # about x
+# With the GoalWall, PickPlace runs out of time at 40°: the tilt takes ~200-250 steps, then the
+# Plate goes over the wall (0 of 40 windows). At 28° 18 of 40 (Trashcan and Shelf did worse)
+PLATE_QUICK_TILT: Final = math.radians(28)
 DUMBBELL_TILT: Final = math.radians(58)  # about y: the fingers clear the top disc from 54°
 # then about z, the approach turned from +x towards +y: the Panda's wrist reaches the tilt
 DUMBBELL_YAW: Final = math.radians(30)
@@ -256,15 +259,18 @@ def task_script(task: Task) -> TaskScript:
         task.object == "Dumbbell" and task.obstacle != "None" and objective in TOPPLED_OBJECTIVES
     )
     grasp, grasp_tilt = GRASPS[task.object]
+    held_turn = HELD_TURN.get(task.object, np.eye(3))
     if topple:
         grasp, grasp_tilt = (0.0, 0.0, LYING_GRASP), _turn(2, TOPPLE_YAW)
+        held_turn = _turn(0, math.pi / 2)  # the lying bar along y, as the push leaves it
+    elif (task.object, task.obstacle, objective) == ("Plate", "GoalWall", "PickPlace"):
+        grasp_tilt = _turn(0, PLATE_QUICK_TILT)
+        held_turn = _turn(0, PLATE_QUICK_TILT - math.pi / 2)  # along the fingers, as at 40°
     upright_hand = topple or task.object in ("Box", "Hollowbox")
     if task.obstacle in ("ObjectWall", "ObjectDoor") and upright_hand:
         grasp_tilt = _turn(1, WALL_LEAN.get(task.robot, 0.0)) @ grasp_tilt
     take = -1.0 if task.object == "Hollowbox" else 1.0
     carry_tilt = grasp_tilt
-    # the lying Dumbbell's bar along y, as the push leaves it
-    held_turn = _turn(0, math.pi / 2) if topple else HELD_TURN.get(task.object, np.eye(3))
     exact = topple or task.object in HELD_TURN  # turned: the bounding box overstates its reach
     below = _reach_below(shape, grasp, held_turn, exact)
     # what the carried object must clear: table 2's walls, the can, the GoalWall
