@@ -12,11 +12,10 @@ The controller is composed from the task's elements (`task_script`):
   until it lies along them (`HELD_TURN`), so it is carried tilted, and levelled for the shelf;
 - obstacle → route: over ObjectWall and ObjectDoor (the door's posts have no lintel) at a
   clearance height while the hand is on the robot's side of them (the Panda's hand leaning
-  back 12° there, so that its forearm, which trails the hand, clears the wall's top); around
-  the GoalWall's free end rather than over it, which Push (lifting ends its episode) and Shelf
-  need, except the Dumbbell and the Plate for PickPlace and Trashcan: their tilted grasps
-  trail the wrist ~10 cm, which meets the wall on the way round, so they are lifted over the
-  wall's top (the toppled Dumbbell too: round the end it did no better);
+  back 12° there, so that its forearm, which trails the hand, clears the wall's top); over the
+  GoalWall's top for PickPlace and Trashcan (round its end the tilted grasps' trailing wrists
+  meet the wall, and the detour lies at some arms' reach), around its free end for Push
+  (lifting ends its episode) and the Shelf (entered low);
 - objective → finish: PickPlace lowers the object into table 2 and holds it there; Trashcan
   opens over the can (the Hollowbox, which does not come off the fingers, is lowered into it);
   Shelf carries the object at the opening's height, the hand tilted 60° towards the shelf so
@@ -116,11 +115,12 @@ HELD_GAP: Final = {"Hollowbox": 0.0008, "Plate": -0.001}
 # towards +x), which takes the forearm past the wall (Panda Box and Hollowbox with either: 4 →
 # 16 of 16 tasks at 3 seeds; 20° and 30° leaned too far, and the other arms fail leaned)
 WALL_LEAN: Final = {"Panda": math.radians(12)}
-LIFTED_OVER: Final = ("PickPlace", "Trashcan")  # the objectives whose route may pass over a wall
-# the objects held with the hand tilted (the Dumbbell's side grasp, the Plate's pinch), whose wrist
-# trails ~10 cm behind them: round the GoalWall's end it meets the wall (Plate Trashcan: 7 of 12
-# windows round it, 11 of 12 over it, BENCHMARKS.md)
-WRIST_TRAILING: Final = ("Dumbbell", "Plate")
+# The objectives whose carry goes over the GoalWall; Push (lifting ends it) and the Shelf (entered
+# low) go round its free end. Round it, the tilted grasps' trailing wrists met the wall (Plate
+# Trashcan: 7 of 12 windows round it, 11 of 12 over it), and the Hollowbox's detour out to the
+# wall's end lay at the Jaco's and the Kinova3's reach (its 8 tasks: 57 → 76 of 80 windows over
+# it, the Box's 80 of 80 either way; BENCHMARKS.md)
+LIFTED_OVER: Final = ("PickPlace", "Trashcan")
 # Behind an object wall or door the Dumbbell's side grasp has its wrist where the wall is, and
 # round or over the GoalWall it trails into the wall or takes too long. With an obstacle the
 # upright Dumbbell is pushed over first (its top disc, along +y) and its bar, lying, taken from
@@ -309,15 +309,13 @@ def task_script(task: Task) -> TaskScript:
         cx, cy, cz = TRASHCAN_POS
         finish = (cx, cy, cz + 0.09)
     detour = over_wall_z = None
-    if task.obstacle == "GoalWall" and task.object in WRIST_TRAILING and objective in LIFTED_OVER:
-        # over the wall: around its end, the wrist trailing the tilted hand meets the wall
+    if task.obstacle == "GoalWall" and objective in LIFTED_OVER:
         over_wall_z = _wall_extent("GoalWall")[2] + CLEARANCE + below
     elif task.obstacle == "GoalWall":
-        # low (Push, Shelf), the arm passes the wall's end only with the hand well beyond it
-        margin = 0.08 if objective in ("Push", "Shelf") else CLEARANCE
+        # low, the arm passes the wall's end only with the hand well (8 cm) beyond it
         table_edge = BIN1_POS[0] + BIN1_HALF[0] - 0.015  # inside table 1's rim
         hr = shape.horizontal_radius
-        detour = min(_wall_extent("GoalWall")[1] + hr + margin, table_edge - hr)
+        detour = min(_wall_extent("GoalWall")[1] + hr + 0.08, table_edge - hr)
         if objective == "Shelf":
             # into the shelf beside the wall: the tilted hand's wrist trails behind the object
             finish = (detour, finish[1], finish[2])

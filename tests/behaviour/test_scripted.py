@@ -109,10 +109,9 @@ def test_waypoints_clear_the_fixtures() -> None:
             assert script.carry_z - script.below > 0.90  # table 2's walls
         if task.objective == "Trashcan":
             assert script.carry_z - script.below > TRASHCAN_POS[2] + 0.16  # the can's rim
-        if task.obstacle == "GoalWall" and script.wall_detour_x is None:
+        if task.obstacle == "GoalWall" and task.objective in ("PickPlace", "Trashcan"):
             # lifted over the wall instead of around its end
-            assert task.objective in ("PickPlace", "Trashcan")
-            assert script.over_wall_z is not None
+            assert script.wall_detour_x is None and script.over_wall_z is not None
             assert script.over_wall_z - script.below > wall_top
         elif task.obstacle == "GoalWall":
             assert script.wall_detour_x - radius > wall_end
