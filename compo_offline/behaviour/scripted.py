@@ -132,10 +132,12 @@ PUSH: Final = (0.0, 1.0, 0.0)  # the push's direction
 # the hand turned about the vertical for the push, so that it is turned across the bar that
 # the push lays along +y before it comes to take it (the arms turn the hand ~0.006 rad a step)
 TOPPLE_YAW: Final = math.radians(90)
-# the closed fingers' site beside the top disc's rim, this far back from its centre and this
-# far above it, so that the fingertips (FINGER_REACH below the site) press on the disc's edge
+# the closed fingers' site beside the top disc's rim, this far back from its centre and this far
+# below it, so that the fingers press on the disc's edge above their tips (FINGER_REACH below the
+# site). Pressed with the tips (the site 1 cm above the centre) the Kinova3's hand stalled on the
+# rim: its 9 tasks 32 of 90 windows, 51 at 1 cm below, 0 at 1.5 cm above, 5 at 2 cm below
 PUSH_BACK: Final = 0.075
-PUSH_HEIGHT: Final = 0.01
+PUSH_HEIGHT: Final = -0.01
 # how far from the push's line the hand may stray, across it (in height 1.5 cm) and still push:
 # at 1.5 cm the Panda's hand, lagging, left the push and the Dumbbell fell back upright
 PUSH_ACROSS: Final = 0.025

@@ -189,11 +189,11 @@ def test_dumbbell_is_pushed_over_with_an_obstacle_except_for_the_shelf() -> None
 
 def test_topple_pushes_the_top_disc_along_y() -> None:
     """The push's waypoints on hand-built states: beside the top disc (7.5 cm towards −y, 1 cm
-    above its centre), then 3 cm past it; a falling Dumbbell is left alone."""
+    below its centre), then 3 cm past it; a falling Dumbbell is left alone."""
     script = task_script(Task.parse("IIWA_Dumbbell_GoalWall_PickPlace"))
     obj = np.array([0.1, -0.3, 0.872])
     top = obj + np.array([0.0, 0.0, 0.045])
-    beside = top + np.array([0.0, -0.075, 0.01])
+    beside = top + np.array([0.0, -0.075, -0.01])
     above = beside + np.array([0.0, 0.0, 0.06])
     upright, upside_down = np.eye(3), _turn(0, np.pi)
     for rotation in (upright, upside_down):
@@ -203,7 +203,7 @@ def test_topple_pushes_the_top_disc_along_y() -> None:
         assert _topple_target(script, obj, rotation, near) == pytest.approx(beside)
         pushing = beside + np.array([0.0, 0.02, 0.0])
         assert _topple_target(script, obj, rotation, pushing) == pytest.approx(
-            top + np.array([0, 0.03, 0.01])
+            top + np.array([0, 0.03, -0.01])
         )
     falling = _turn(0, np.radians(-50))
     site = np.array([0.1, -0.28, 0.93])
