@@ -190,14 +190,15 @@ def main() -> None:
             flush=True,
         )
     start = time.perf_counter()
-    for lo in range(0, 0 if args.summary_only else len(tasks), args.pool_size):
-        done = read_results(args.results)
-        chunk = tasks[lo : lo + args.pool_size]
+    # pools of the tasks with windows still to run only: a recorded task is not run again
+    done = read_results(args.results)
+    pending = [t for t in tasks if any((t.name, s) not in done for s in seeds)]
+    for lo in range(0, 0 if args.summary_only else len(pending), args.pool_size):
+        chunk = pending[lo : lo + args.pool_size]
         todo = [s for s in seeds if any((t.name, s) not in done for t in chunk)]
-        if todo:
-            run_pool(chunk, todo, args.workers, args.results)
-            print(f"  {lo + len(chunk)}/{len(tasks)} tasks, {time.perf_counter() - start:.0f} s",
-                  flush=True)  # fmt: skip
+        run_pool(chunk, todo, args.workers, args.results)
+        print(f"  {lo + len(chunk)}/{len(pending)} tasks to run, "
+              f"{time.perf_counter() - start:.0f} s", flush=True)  # fmt: skip
     done = read_results(args.results)
     done = {k: v for k, v in done.items() if k[1] in seeds}
     rates = summarize(done, tasks)
