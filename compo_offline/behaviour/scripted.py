@@ -267,7 +267,8 @@ def task_script(task: Task) -> TaskScript:
         held_turn = _turn(0, math.pi / 2)  # the lying bar along y, as the push leaves it
     elif (task.object, task.obstacle, objective) == ("Plate", "GoalWall", "PickPlace"):
         grasp_tilt = _turn(0, PLATE_QUICK_TILT)
-        held_turn = _turn(0, PLATE_QUICK_TILT - math.pi / 2)  # along the fingers, as at 40°
+        # the disc taken to lie along the fingers, as measured at 40° (not measured at 28°)
+        held_turn = _turn(0, PLATE_QUICK_TILT - math.pi / 2)
     upright_hand = topple or task.object in ("Box", "Hollowbox")
     if task.obstacle in ("ObjectWall", "ObjectDoor") and upright_hand:
         grasp_tilt = _turn(1, WALL_LEAN.get(task.robot, 0.0)) @ grasp_tilt
