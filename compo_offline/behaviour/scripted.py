@@ -115,6 +115,18 @@ HELD_GAP: Final = {"Hollowbox": 0.0008, "Plate": -0.001}
 # towards +x), which takes the forearm past the wall (Panda Box and Hollowbox with either: 4 →
 # 16 of 16 tasks at 3 seeds; 20° and 30° leaned too far, and the other arms fail leaned)
 WALL_LEAN: Final = {"Panda": math.radians(12)}
+# Behind an object wall or door, these arms pinch the Plate by its rim towards the goal table
+# (+y), the hand tilted towards −y, for these objectives. From the −y rim, their trailing wrists
+# met the door's far post (IIWA) or ran out of reach with the Plate at the far end of its range
+# (y ≈ −0.32: the Jaco and the Kinova3). Measured at 10 seeds (BENCHMARKS.md): the Panda does
+# worse from +y (ObjectDoor Push 10 → 0 of 10), the Kinova3's PickPlace and Trashcan stall
+# lowering the Plate over table 2 (0 of 4 each), and no arm's Shelf takes it (the disc must trail the
+# fingers into the shelf).
+PLATE_GOAL_RIM: Final = {
+    "IIWA": ("PickPlace", "Push", "Trashcan"),
+    "Jaco": ("PickPlace", "Push", "Trashcan"),
+    "Kinova3": ("Push",),
+}
 # The objectives whose carry goes over the GoalWall; Push (lifting ends it) and the Shelf (entered
 # low) go round its free end. Round it, the tilted grasps' trailing wrists met the wall (Plate
 # Trashcan: 7 of 12 windows round it, 11 of 12 over it), and the Hollowbox's detour out to the
@@ -269,6 +281,16 @@ def task_script(task: Task) -> TaskScript:
         grasp_tilt = _turn(0, PLATE_QUICK_TILT)
         # the disc taken to lie along the fingers, as measured at 40° (not measured at 28°)
         held_turn = _turn(0, PLATE_QUICK_TILT - math.pi / 2)
+    elif (
+        task.object == "Plate"
+        and task.obstacle in ("ObjectWall", "ObjectDoor")
+        and objective in PLATE_GOAL_RIM.get(task.robot, ())
+    ):
+        # the same grasp turned half a turn about the vertical: the rim towards the goal table
+        half_turn = _turn(2, math.pi)
+        grasp = (-grasp[0], -grasp[1], grasp[2])
+        grasp_tilt = half_turn @ grasp_tilt @ half_turn.T
+        held_turn = half_turn @ held_turn @ half_turn.T
     upright_hand = topple or task.object in ("Box", "Hollowbox")
     if task.obstacle in ("ObjectWall", "ObjectDoor") and upright_hand:
         grasp_tilt = _turn(1, WALL_LEAN.get(task.robot, 0.0)) @ grasp_tilt

@@ -168,6 +168,28 @@ def test_held_plate_is_carried_clear_of_the_table_without_ending_push() -> None:
         assert shelf.below < 0.03
 
 
+def test_plate_behind_object_walls_is_pinched_by_its_goal_side_rim() -> None:
+    """The IIWA and the Jaco (the Kinova3 for Push) take the Plate behind an object wall or
+    door by its +y rim, the hand tilted towards −y: the −y grasp turned half a turn about z,
+    so it reaches as far below the origin; the Panda and the Shelf keep the −y rim."""
+    down = np.array([0.0, 0.0, -1.0])
+    for task in all_tasks():
+        if task.object != "Plate" or task.obstacle not in ("ObjectWall", "ObjectDoor"):
+            continue
+        script = task_script(task)
+        no_wall = task_script(Task(task.robot, "Plate", "None", task.objective))
+        goal_rim = task.objective != "Shelf" and (
+            task.robot in ("IIWA", "Jaco") or (task.robot, task.objective) == ("Kinova3", "Push")
+        )
+        sign = -1.0 if goal_rim else 1.0
+        assert script.grasp == pytest.approx((0.0, sign * -0.035, 0.02))
+        approach = script.grasp_tilt @ down
+        assert approach == pytest.approx(
+            [0.0, sign * np.sin(np.radians(40)), -np.cos(np.radians(40))]
+        )
+        assert script.below == pytest.approx(no_wall.below)
+
+
 def test_dumbbell_is_pushed_over_with_an_obstacle_except_for_the_shelf() -> None:
     """Toppled, the Dumbbell lies on its discs' rims (radius 4.5 cm) with its bar along y, and
     the upright hand is turned a quarter turn so that its fingers close across the bar (x)."""
@@ -237,6 +259,7 @@ COVERING = [
     "Panda_Hollowbox_ObjectWall_PickPlace",
     "IIWA_Dumbbell_ObjectWall_PickPlace",  # pushed over, then taken lying
     "Jaco_Dumbbell_ObjectDoor_Push",
+    "IIWA_Plate_ObjectDoor_Trashcan",  # the Plate by its goal-side rim
 ]
 
 
