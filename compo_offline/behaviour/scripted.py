@@ -7,9 +7,11 @@ The controller is composed from the task's elements (`task_script`):
   about the vertical (the Panda's wrist reaches the tilt only so), or, with an obstacle and
   for every objective but the Shelf, the Dumbbell pushed over first (the closed hand against
   its top disc, along +y) and its lying bar taken from above between the discs, the hand
-  upright and turned across the bar (`TOPPLED_OBJECTIVES`); Plate: the disc's rim
-  pinched from the robot's side with the hand tilted 40°, where the disc turns in the fingers
-  until it lies along them (`HELD_TURN`), so it is carried tilted, and levelled for the shelf;
+  upright and turned across the bar (`TOPPLED_OBJECTIVES`); Plate: the disc's −y rim
+  pinched with the hand tilted 40° towards +y (behind an object wall or door, for some arms,
+  the +y rim with the hand tilted towards −y: `PLATE_GOAL_RIM`), where the disc turns in the
+  fingers until it lies along them (`HELD_TURN`), so it is carried tilted, and levelled for the
+  shelf;
 - obstacle → route: over ObjectWall and ObjectDoor (the door's posts have no lintel) at a
   clearance height while the hand is on the robot's side of them (the Panda's hand leaning
   back 12° there, so that its forearm, which trails the hand, clears the wall's top); over the
@@ -120,8 +122,8 @@ WALL_LEAN: Final = {"Panda": math.radians(12)}
 # met the door's far post (IIWA) or ran out of reach with the Plate at the far end of its range
 # (y ≈ −0.32: the Jaco and the Kinova3). Measured at 10 seeds (BENCHMARKS.md): the Panda does
 # worse from +y (ObjectDoor Push 10 → 0 of 10), the Kinova3's PickPlace and Trashcan stall
-# lowering the Plate over table 2 (0 of 4 each), and no arm's Shelf takes it (the disc must trail the
-# fingers into the shelf).
+# lowering the Plate over table 2 (0 of 4 each), and no arm's Shelf does it (0 of 32 windows at
+# 4 seeds: held by that rim, the disc trails the fingers, so the wrist enters the shelf first).
 PLATE_GOAL_RIM: Final = {
     "IIWA": ("PickPlace", "Push", "Trashcan"),
     "Jaco": ("PickPlace", "Push", "Trashcan"),
