@@ -106,6 +106,16 @@ CLEARANCE: Final = 0.03  # margin over walls, rims and fixtures
 # how far off the approach line the grip site may be to close (default 6 mm); the Jaco and
 # the Kinova3 stop ~1 cm short of the far Plate's rim, which the tilted pinch still holds
 AT_GRASP: Final = {"Plate": 0.012}
+# how far along the approach line from the grasp point the grip site may be to close (default
+# 12 mm). The closed fingers going into the cup rub its walls and creep down the last 2 cm
+# (~100 steps on the Jaco); opened up to 2 cm short, the cup is held up to 8 mm higher in the
+# fingers. The Shelf keeps 12 mm: its carry height is set for the cup held that low
+# (`SHELF_CLEARANCE`; at 2 cm, the IIWA's ObjectDoor Shelf went from 10 to 8 of 10)
+AT_DEPTH: Final = {
+    ("Hollowbox", "PickPlace"): 0.02,
+    ("Hollowbox", "Push"): 0.02,
+    ("Hollowbox", "Trashcan"): 0.02,
+}
 # how far short of closed (CLOSED_GAP) the fingers stop on the held object, at least (default
 # 4 mm; the cup, opened from inside, 0.8 mm). The Plate's rim leaves the fingers 0.3 mm short of
 # closed, so for it a closed gripper at the grasp point counts as holding: if nothing is held,
@@ -549,7 +559,9 @@ def _act_one(script: TaskScript, row: np.ndarray, fields: dict[str, slice]) -> n
     approach = grasp_tilt @ DOWN
     depth = float(error @ approach)
     lateral = math.hypot(*(error - depth * approach))
-    at_grasp = lateral < AT_GRASP.get(script.task.object, 0.006) and abs(depth) < 0.012
+    task = script.task
+    at_depth = AT_DEPTH.get((task.object, task.objective), 0.012)
+    at_grasp = lateral < AT_GRASP.get(task.object, 0.006) and abs(depth) < at_depth
     # the fingers stopped on something: short of closed (or, opening from inside, just off it)
     lowest = CLOSED_GAP + HELD_GAP.get(script.task.object, 0.004)
     something_held = lowest < gap < 2 * OPEN_FINGER - 0.008

@@ -233,6 +233,23 @@ def test_topple_pushes_the_top_disc_along_y() -> None:
     assert _topple_target(script, obj, falling, site) == pytest.approx([0.1, -0.28, top_z + 0.06])
 
 
+def test_cup_opens_up_to_2_cm_above_its_grasp_point_but_for_the_shelf() -> None:
+    """The closed fingers 1.6 cm above the Hollowbox's grasp point (3 cm over its origin), on
+    the approach line: they open there (−1) for PickPlace, Push and Trashcan, and go on down,
+    closed (+1), for the Shelf, whose carry height wants the cup held low."""
+    layout = observation_layout(True)
+    row = np.zeros(layout.dim)
+    row[layout.fields["robot0_joint_pos_cos"]] = 1.0
+    row[layout.fields["obj_quat"]] = [0.0, 0.0, 0.0, 1.0]
+    obj = np.array([0.1, -0.26, 0.828])
+    row[layout.fields["obj_pos"]] = obj
+    row[layout.fields["robot0_eef_pos"]] = obj + np.array([0.0, 0.0, 0.03 + 0.016])
+    row[layout.fields["robot0_gripper_qpos"]] = [-0.0115, 0.0115]  # closed on nothing
+    for objective, grip in (("PickPlace", -1), ("Push", -1), ("Trashcan", -1), ("Shelf", 1)):
+        action = ScriptedExpert([Task("Jaco", "Hollowbox", "None", objective)]).act(row[None])
+        assert action[0, 7] == grip, objective
+
+
 def test_the_hand_turns_across_the_bar_the_shorter_way() -> None:
     """Of the two hand turns that close the fingers across a lying bar, the nearer one."""
     for hand_deg, bar_deg, expected_deg in (
