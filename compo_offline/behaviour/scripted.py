@@ -108,9 +108,9 @@ CLEARANCE: Final = 0.03  # margin over walls, rims and fixtures
 AT_GRASP: Final = {"Plate": 0.012}
 # how far along the approach line from the grasp point the grip site may be to close (default
 # 12 mm). The closed fingers going into the cup rub its walls and creep down the last 2 cm
-# (~100 steps on the Jaco); opened up to 2 cm short, the cup is held up to 8 mm higher in the
-# fingers. The Shelf keeps 12 mm: its carry height is set for the cup held that low
-# (`SHELF_CLEARANCE`; at 2 cm, the IIWA's ObjectDoor Shelf went from 10 to 8 of 10)
+# (~100 steps on the Jaco); opened up to 2 cm short, the fingers hold the cup up to 8 mm nearer
+# its rim. The Shelf keeps 12 mm: at 2 cm the IIWA's ObjectDoor Shelf went from 10 to 8 of 10,
+# and more shelf clearance did not bring it back (BENCHMARKS.md)
 AT_DEPTH: Final = {
     ("Hollowbox", "PickPlace"): 0.02,
     ("Hollowbox", "Push"): 0.02,
