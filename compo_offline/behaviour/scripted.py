@@ -5,13 +5,13 @@ The controller is composed from the task's elements (`task_script`):
   closed fingers go into the cup and open against its walls); Dumbbell's bar from the robot's
   side, the hand tilted 58° so the fingers pass under the top disc and that approach turned 30°
   about the vertical (the Panda's wrist reaches the tilt only so), or, with an obstacle and
-  for every objective but the Shelf, the Dumbbell pushed over first (the closed hand against
-  its top disc, along +y) and its lying bar taken from above between the discs, the hand
-  upright and turned across the bar (`TOPPLED_OBJECTIVES`); Plate: the disc's −y rim
-  pinched with the hand tilted 40° towards +y (behind an object wall or door, for some arms,
-  the +y rim with the hand tilted towards −y: `PLATE_GOAL_RIM`), where the disc turns in the
-  fingers until it lies along them (`HELD_TURN`), so it is carried tilted, and levelled for the
-  shelf;
+  for every objective but the Shelf (and for the Panda's Push without one), the Dumbbell
+  pushed over first (the closed hand against its top disc, along +y) and its lying bar taken
+  from above between the discs, the hand upright and turned across the bar
+  (`TOPPLED_OBJECTIVES`); Plate: the disc's −y rim pinched with the hand tilted 40° towards +y
+  (behind an object wall or door, for some arms, the +y rim with the hand tilted towards −y:
+  `PLATE_GOAL_RIM`), where the disc turns in the fingers until it lies along them
+  (`HELD_TURN`), so it is carried tilted, and levelled for the shelf;
 - obstacle → route: over ObjectWall and ObjectDoor (the door's posts have no lintel) at a
   clearance height while the hand is on the robot's side of them (the Panda's hand leaning
   back 12° there, so that its forearm, which trails the hand, clears the wall's top); over the
@@ -151,6 +151,10 @@ LIFTED_OVER: Final = ("PickPlace", "Trashcan")
 # above between the discs, the hand upright and turned across the bar, as the Box. Not for the
 # Shelf: the upright hand's wrist meets the shelf's top block, and the side grasp turns to it
 TOPPLED_OBJECTIVES: Final = ("PickPlace", "Push", "Trashcan")
+# Without an obstacle, only the Panda's Push: its side grasp stopped the bar 6 cm short of the
+# goal with joint 6 at its limit (3 of 10 seeds), pushed over it is 10 of 10. The Kinova3 pushes
+# over too slowly (10 → 4 of 10), and the other tasks are at 9-10 of 10 with the side grasp
+TOPPLED_WITHOUT_OBSTACLE: Final = (("Panda", "Push"),)
 DUMBBELL_TOP: Final = 0.045  # the top disc's centre above the Dumbbell's origin (object frame)
 PUSH: Final = (0.0, 1.0, 0.0)  # the push's direction
 # the hand turned about the vertical for the push, so that it is turned across the bar that
@@ -282,7 +286,9 @@ def task_script(task: Task) -> TaskScript:
     rest_z = TABLE_Z - shape.bottom  # the object origin's height on a table
     objective = task.objective
     topple = (
-        task.object == "Dumbbell" and task.obstacle != "None" and objective in TOPPLED_OBJECTIVES
+        task.object == "Dumbbell"
+        and objective in TOPPLED_OBJECTIVES
+        and (task.obstacle != "None" or (task.robot, objective) in TOPPLED_WITHOUT_OBSTACLE)
     )
     grasp, grasp_tilt = GRASPS[task.object]
     held_turn = HELD_TURN.get(task.object, np.eye(3))

@@ -191,14 +191,17 @@ def test_plate_behind_object_walls_is_pinched_by_its_goal_side_rim() -> None:
 
 
 def test_dumbbell_is_pushed_over_with_an_obstacle_except_for_the_shelf() -> None:
-    """Toppled, the Dumbbell lies on its discs' rims (radius 4.5 cm) with its bar along y, and
-    the upright hand is turned a quarter turn so that its fingers close across the bar (x)."""
+    """Toppled (with an obstacle, and the Panda's Push without one), the Dumbbell lies on its
+    discs' rims (radius 4.5 cm) with its bar along y, and the upright hand is turned a quarter
+    turn so that its fingers close across the bar (x)."""
     table_top, lift_limit = 0.82, 0.9
     for task in all_tasks():
         if task.object != "Dumbbell":
             continue
         script = task_script(task)
-        assert script.topple == (task.obstacle != "None" and task.objective != "Shelf")
+        pandas_push = (task.robot, task.objective) == ("Panda", "Push")
+        expected = task.objective != "Shelf" and (task.obstacle != "None" or pandas_push)
+        assert script.topple == expected
         if not script.topple:
             continue
         assert script.below == pytest.approx(0.045)
