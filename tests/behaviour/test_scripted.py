@@ -239,7 +239,7 @@ def test_topple_pushes_the_top_disc_along_y() -> None:
 def test_cup_opens_up_to_2_cm_above_its_grasp_point_but_for_the_shelf() -> None:
     """The closed fingers 1.6 cm above the Hollowbox's grasp point (3 cm over its origin), on
     the approach line: they open there (−1) for PickPlace, Push and Trashcan, and go on down,
-    closed (+1), for the Shelf, whose carry height wants the cup held low."""
+    closed (+1), for the Shelf, which opens only within 12 mm."""
     layout = observation_layout(True)
     row = np.zeros(layout.dim)
     row[layout.fields["robot0_joint_pos_cos"]] = 1.0
