@@ -18,6 +18,14 @@ and the bare `env.step` rate of the same pool (random actions, same tasks and wo
     .venv/bin/python scripts/bench_collect.py throughput --rows 5000
     .venv/bin/python scripts/bench_collect.py speed --steps 48000 --anchor-tree ../main-cb93ec0
 
+update: where one PPO update's time goes (`MultiTaskPPO.update`, the curve's settings, all 128
+policy and 128 value iterations) on one epoch's rows of the 4 tasks (their reset observations
+with Gaussian noise on every entry but the task one-hots: the update's cost depends on the rows'
+number and tasks, not their values), by torch profiler op: batched matmuls, tanh forward and
+backward, the grouping's gathers, and the rest.
+
+    .venv/bin/python scripts/bench_collect.py update --threads 2
+
 learning: plots a PPO run's per-task mean return and success (its window) against env steps,
 from the run's `task_metrics.csv`, with the medium and expert targets, and prints when each task
 first reached each target.
@@ -253,6 +261,74 @@ def speed(args: argparse.Namespace) -> None:
               f"{rate / bare:.2f} (bare {bare:.0f}) |", flush=True)  # fmt: skip
 
 
+# torch ops of an update by kind: the dense matmuls, the activation, the grouping's gathers
+UPDATE_OP_KINDS = {
+    "matmul (bmm, baddbmm, mm, addmm)": ("aten::bmm", "aten::baddbmm", "aten::mm", "aten::addmm"),
+    "tanh and its backward": ("aten::tanh", "aten::tanh_backward"),
+    "grouping (cat, index_select, index_add)": (
+        "aten::cat",
+        "aten::index_select",
+        "aten::index_add",
+    ),
+}
+
+
+def update(args: argparse.Namespace) -> None:
+    import torch
+    from torch.profiler import ProfilerActivity, profile
+
+    from compo_offline.behaviour.ppo import MultiTaskPPO, PPOBuffer
+    from compo_offline.tasks import ACTION_DIM, observation_layout
+
+    torch.set_num_threads(args.threads)
+    cfg = compose("collect", ["dataset=expert", f"tasks=[{','.join(TASKS)}]"])
+    behaviour = cfg.behaviour
+    behaviour.target_kl = float("inf")  # every policy iteration, as the learning run does
+    layout = observation_layout(True)
+    ids = np.zeros(layout.dim, dtype=bool)
+    for axis in ("object", "robot", "obstacle", "objective"):
+        ids[layout.one_hot_slice(axis)] = True
+    rng = np.random.default_rng(0)
+    rows = behaviour.steps_per_epoch // len(TASKS)
+    blocks = []
+    for name in TASKS:
+        reset, _ = make(name).reset(seed=0)
+        block = np.repeat(reset[None], rows, axis=0)
+        block[:, ~ids] += rng.normal(0.0, 0.1, (rows, int((~ids).sum())))
+        blocks.append(block)
+    obs = torch.tensor(np.concatenate(blocks), dtype=torch.float32)
+    n = len(obs)
+    agent = MultiTaskPPO(behaviour, behaviour.network, layout.dim, ACTION_DIM)
+    buffer = PPOBuffer(
+        obs,
+        torch.randn(n, ACTION_DIM),
+        torch.randn(n) - 5.0,
+        torch.randn(n),
+        torch.randn(n),
+        torch.arange(len(TASKS)).repeat_interleave(rows),
+        len(TASKS),
+    )
+    agent.update(buffer)  # warm-up: allocations, first-call dispatch
+    start = time.perf_counter()
+    agent.update(buffer)
+    wall = time.perf_counter() - start
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        agent.update(buffer)
+    self_s = {e.key: e.self_cpu_time_total / 1e6 for e in prof.key_averages()}
+    total = sum(self_s.values())
+    print(f"# {datetime.date.today()} {platform.processor() or platform.machine()}, "
+          f"{n} rows, {args.threads} threads: update {wall:.2f} s wall, "
+          f"{total:.2f} s of op time profiled")  # fmt: skip
+    print("| ops | s | share |")
+    print("|---|---:|---:|")
+    counted = 0.0
+    for kind, names in UPDATE_OP_KINDS.items():
+        seconds = sum(self_s.get(name, 0.0) for name in names)
+        counted += seconds
+        print(f"| {kind} | {seconds:.2f} | {seconds / total:.0%} |")
+    print(f"| everything else | {total - counted:.2f} | {(total - counted) / total:.0%} |")
+
+
 def learning(args: argparse.Namespace) -> None:
     import matplotlib
 
@@ -312,6 +388,8 @@ def main() -> None:
     lr.add_argument("--run", required=True, help="a PPO run directory")
     lr.add_argument("--png", default="docs/ppo_learning_curve.png")
     lr.add_argument("--title", default="Multi-task PPO learning run")
+    u = sub.add_parser("update")
+    u.add_argument("--threads", type=int, default=2, help="torch threads of the update")
     t = sub.add_parser("throughput")
     t.add_argument("--rows", type=int, default=5000)
     args = parser.parse_args()
@@ -319,7 +397,13 @@ def main() -> None:
         throughput(parser.parse_args(["throughput"]))
         curve(parser.parse_args(["curve"]))
     else:
-        benches = {"curve": curve, "throughput": throughput, "speed": speed, "learning": learning}
+        benches = {
+            "curve": curve,
+            "throughput": throughput,
+            "speed": speed,
+            "learning": learning,
+            "update": update,
+        }
         benches[args.bench](args)
 
 
