@@ -116,6 +116,10 @@ AT_DEPTH: Final = {
     ("Hollowbox", "Push"): 0.02,
     ("Hollowbox", "Trashcan"): 0.02,
 }
+# how far from the grasp point the grip site may be while it holds the object (default 2.5 cm).
+# The pinched Plate turns in the fingers and its grasp point, 2.5 cm in from the rim, moves away
+# with it: at 2.5 cm the fingers opened on a Plate still held (Jaco, no obstacle, seed 8)
+HELD_RADIUS: Final = {"Plate": 0.035}
 # how far short of closed (CLOSED_GAP) the fingers stop on the held object, at least (default
 # 4 mm; the cup, opened from inside, 0.8 mm). The Plate's rim leaves the fingers 0.3 mm short of
 # closed, so for it a closed gripper at the grasp point counts as holding: if nothing is held,
@@ -571,7 +575,8 @@ def _act_one(script: TaskScript, row: np.ndarray, fields: dict[str, slice]) -> n
     # the fingers stopped on something: short of closed (or, opening from inside, just off it)
     lowest = CLOSED_GAP + HELD_GAP.get(script.task.object, 0.004)
     something_held = lowest < gap < 2 * OPEN_FINGER - 0.008
-    holding = math.hypot(*error) < 0.025 and something_held and finger_speed < 0.01
+    near = math.hypot(*error) < HELD_RADIUS.get(task.object, 0.025)
+    holding = near and something_held and finger_speed < 0.01
 
     take, tilt = script.take, grasp_tilt
     if script.done(obj):

@@ -253,6 +253,26 @@ def test_cup_opens_up_to_2_cm_above_its_grasp_point_but_for_the_shelf() -> None:
         assert action[0, 7] == grip, objective
 
 
+def test_a_turned_plate_is_still_held_3_cm_from_its_grasp_point() -> None:
+    """Fingers stopped half closed on something (gap 0), the grip site 2 or 3 cm beside the
+    grasp point: the Plate, which turns in the fingers, is held at both and carried (+1); the
+    Box only at 2 cm, and at 3 cm the fingers open (−1) to take it again."""
+    layout = observation_layout(True)
+    obj = np.array([0.1, -0.26, 0.84])
+    for name, grasp, holds_at_3_cm in (
+        ("Plate", (0.0, -0.035, 0.02), True),
+        ("Box", (0, 0, 0.005), False),
+    ):
+        for off, held in ((0.02, True), (0.03, holds_at_3_cm)):
+            row = np.zeros(layout.dim)
+            row[layout.fields["robot0_joint_pos_cos"]] = 1.0
+            row[layout.fields["obj_quat"]] = [0.0, 0.0, 0.0, 1.0]
+            row[layout.fields["obj_pos"]] = obj
+            row[layout.fields["robot0_eef_pos"]] = obj + np.array(grasp) + np.array([off, 0, 0])
+            expert = ScriptedExpert([Task("IIWA", name, "None", "PickPlace")])
+            assert expert.act(row[None])[0, 7] == (1 if held else -1), (name, off)
+
+
 def test_the_hand_turns_across_the_bar_the_shorter_way() -> None:
     """Of the two hand turns that close the fingers across a lying bar, the nearer one."""
     for hand_deg, bar_deg, expected_deg in (
