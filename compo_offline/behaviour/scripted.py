@@ -86,8 +86,14 @@ DAMPING: Final = 0.05  # damped least squares λ
 _DAMPING_6: Final = DAMPING**2 * np.eye(6)
 PLATE_TILT: Final = math.radians(40)  # about x
 # With the GoalWall, PickPlace runs out of time at 40°: the tilt takes ~200-250 steps, then the
-# Plate goes over the wall (0 of 40 windows). At 28° 18 of 40 (Trashcan and Shelf did worse)
+# Plate goes over the wall (0 of 40 windows). At 28° 18 of 40. For the Trashcan only the
+# Kinova3 gains (7 → 10 of 10; the IIWA 10 → 7, the others level); the Shelf does worse
 PLATE_QUICK_TILT: Final = math.radians(28)
+# the (robot, objective) pairs that tilt the Plate 28° with the GoalWall
+PLATE_QUICK_TILTED: Final = (
+    *((robot, "PickPlace") for robot in ("IIWA", "Jaco", "Kinova3", "Panda")),
+    ("Kinova3", "Trashcan"),
+)
 DUMBBELL_TILT: Final = math.radians(58)  # about y: the fingers clear the top disc from 54°
 # then about z, the approach turned from +x towards +y: the Panda's wrist reaches the tilt
 DUMBBELL_YAW: Final = math.radians(30)
@@ -299,7 +305,11 @@ def task_script(task: Task) -> TaskScript:
     if topple:
         grasp, grasp_tilt = (0.0, 0.0, LYING_GRASP), _turn(2, TOPPLE_YAW)
         held_turn = _turn(0, math.pi / 2)  # the lying bar along y, as the push leaves it
-    elif (task.object, task.obstacle, objective) == ("Plate", "GoalWall", "PickPlace"):
+    elif (
+        task.object == "Plate"
+        and task.obstacle == "GoalWall"
+        and ((task.robot, objective) in PLATE_QUICK_TILTED)
+    ):
         grasp_tilt = _turn(0, PLATE_QUICK_TILT)
         # the disc taken to lie along the fingers, as measured at 40° (not measured at 28°)
         held_turn = _turn(0, PLATE_QUICK_TILT - math.pi / 2)

@@ -190,6 +190,22 @@ def test_plate_behind_object_walls_is_pinched_by_its_goal_side_rim() -> None:
         assert script.below == pytest.approx(no_wall.below)
 
 
+def test_plate_over_the_goal_wall_is_tilted_less_for_pickplace_and_the_kinova3s_trashcan() -> None:
+    """With the GoalWall the hand tilts 28° (not 40°) towards +y for every PickPlace and for
+    the Kinova3's Trashcan; elsewhere it keeps 40°."""
+    down = np.array([0.0, 0.0, -1.0])
+    for task in all_tasks():
+        if task.object != "Plate" or task.obstacle != "GoalWall":
+            continue
+        quick = task.objective == "PickPlace" or (task.robot, task.objective) == (
+            "Kinova3",
+            "Trashcan",
+        )
+        approach = task_script(task).grasp_tilt @ down
+        tilt = np.degrees(np.arctan2(approach[1], -approach[2]))
+        assert tilt == pytest.approx(28.0 if quick else 40.0), task
+
+
 def test_dumbbell_is_pushed_over_with_an_obstacle_except_for_the_shelf() -> None:
     """Toppled (with an obstacle, and the Panda's Push without one), the Dumbbell lies on its
     discs' rims (radius 4.5 cm) with its bar along y, and the upright hand is turned a quarter
