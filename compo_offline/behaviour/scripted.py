@@ -9,8 +9,8 @@ The controller is composed from the task's elements (`task_script`):
   pushed over first (the closed hand against its top disc, along +y) and its lying bar taken
   from above between the discs, the hand upright and turned across the bar
   (`TOPPLED_OBJECTIVES`); Plate: the disc's −y rim pinched with the hand tilted 40° towards +y
-  (behind an object wall or door, for some arms, the +y rim with the hand tilted towards −y:
-  `PLATE_GOAL_RIM`), where the disc turns in the fingers until it lies along them
+  (28° on the Jaco and for some GoalWall tasks; behind an object wall or door, for some arms,
+  the +y rim with the hand tilted towards −y: `PLATE_GOAL_RIM`), where the disc turns in the fingers until it lies along them
   (`HELD_TURN`), so it is carried tilted, and levelled for the shelf;
 - obstacle → route: over ObjectWall and ObjectDoor (the door's posts have no lintel) at a
   clearance height while the hand is on the robot's side of them (the Panda's hand leaning
@@ -89,6 +89,10 @@ PLATE_TILT: Final = math.radians(40)  # about x
 # Plate goes over the wall (0 of 40 windows). At 28° 18 of 40. For the Trashcan only the
 # Kinova3 gains (7 → 10 of 10; the IIWA 10 → 7, the others level); the Shelf does worse
 PLATE_QUICK_TILT: Final = math.radians(28)
+# Per arm, the Plate's tilt everywhere else: the Jaco at 28° (its no-obstacle tasks 34 → 40 of 40
+# windows, behind object walls 60 → 78 of 120, the GoalWall's level; at 34°, 27 of 40 without an
+# obstacle). The Kinova3 gained 2 windows of 120 at 28° and is left at 40°
+PLATE_ARM_TILT: Final = {"Jaco": PLATE_QUICK_TILT}
 # the (robot, objective) pairs that tilt the Plate 28° with the GoalWall
 PLATE_QUICK_TILTED: Final = (
     *((robot, "PickPlace") for robot in ("IIWA", "Jaco", "Kinova3", "Panda")),
@@ -305,24 +309,21 @@ def task_script(task: Task) -> TaskScript:
     if topple:
         grasp, grasp_tilt = (0.0, 0.0, LYING_GRASP), _turn(2, TOPPLE_YAW)
         held_turn = _turn(0, math.pi / 2)  # the lying bar along y, as the push leaves it
-    elif (
-        task.object == "Plate"
-        and task.obstacle == "GoalWall"
-        and ((task.robot, objective) in PLATE_QUICK_TILTED)
-    ):
-        grasp_tilt = _turn(0, PLATE_QUICK_TILT)
-        # the disc taken to lie along the fingers, as measured at 40° (not measured at 28°)
-        held_turn = _turn(0, PLATE_QUICK_TILT - math.pi / 2)
-    elif (
-        task.object == "Plate"
-        and task.obstacle in ("ObjectWall", "ObjectDoor")
-        and objective in PLATE_GOAL_RIM.get(task.robot, ())
-    ):
-        # the same grasp turned half a turn about the vertical: the rim towards the goal table
-        half_turn = _turn(2, math.pi)
-        grasp = (-grasp[0], -grasp[1], grasp[2])
-        grasp_tilt = half_turn @ grasp_tilt @ half_turn.T
-        held_turn = half_turn @ held_turn @ half_turn.T
+    elif task.object == "Plate":
+        quick = task.obstacle == "GoalWall" and (task.robot, objective) in PLATE_QUICK_TILTED
+        tilt = PLATE_QUICK_TILT if quick else PLATE_ARM_TILT.get(task.robot, PLATE_TILT)
+        if tilt != PLATE_TILT:
+            grasp_tilt = _turn(0, tilt)
+            # the disc taken to lie along the fingers, as measured at 40° (not measured at 28°)
+            held_turn = _turn(0, tilt - math.pi / 2)
+        if task.obstacle in ("ObjectWall", "ObjectDoor") and objective in PLATE_GOAL_RIM.get(
+            task.robot, ()
+        ):
+            # the same grasp turned half a turn about the vertical: the rim towards the goal table
+            half_turn = _turn(2, math.pi)
+            grasp = (-grasp[0], -grasp[1], grasp[2])
+            grasp_tilt = half_turn @ grasp_tilt @ half_turn.T
+            held_turn = half_turn @ held_turn @ half_turn.T
     upright_hand = topple or task.object in ("Box", "Hollowbox")
     if task.obstacle in ("ObjectWall", "ObjectDoor") and upright_hand:
         grasp_tilt = _turn(1, WALL_LEAN.get(task.robot, 0.0)) @ grasp_tilt

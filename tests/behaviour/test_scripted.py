@@ -151,7 +151,7 @@ def test_upright_box_reaches_its_bottom() -> None:
 def test_held_plate_is_carried_clear_of_the_table_without_ending_push() -> None:
     """The pinched Plate hangs tilted: Push carries it higher, still under the lift limit."""
     table_top, lift_limit = 0.82, 0.9  # composuite.md §4.2: Push ends when z_obj > 0.9
-    for robot in ("IIWA", "Jaco"):
+    for robot in ("IIWA", "Panda"):  # the arms that tilt it 40°
         upright = task_script(Task(robot, "Box", "None", "Push"))
         plate = task_script(Task(robot, "Plate", "None", "Push"))
         assert upright.carry_z - upright.below == pytest.approx(table_top + 0.01)
@@ -184,23 +184,22 @@ def test_plate_behind_object_walls_is_pinched_by_its_goal_side_rim() -> None:
         sign = -1.0 if goal_rim else 1.0
         assert script.grasp == pytest.approx((0.0, sign * -0.035, 0.02))
         approach = script.grasp_tilt @ down
-        assert approach == pytest.approx(
-            [0.0, sign * np.sin(np.radians(40)), -np.cos(np.radians(40))]
-        )
+        tilt = np.radians(28 if task.robot == "Jaco" else 40)
+        assert approach == pytest.approx([0.0, sign * np.sin(tilt), -np.cos(tilt)])
         assert script.below == pytest.approx(no_wall.below)
 
 
-def test_plate_over_the_goal_wall_is_tilted_less_for_pickplace_and_the_kinova3s_trashcan() -> None:
-    """With the GoalWall the hand tilts 28° (not 40°) towards +y for every PickPlace and for
-    the Kinova3's Trashcan; elsewhere it keeps 40°."""
+def test_plate_tilt_is_28_degrees_on_the_jaco_and_for_some_goal_wall_tasks() -> None:
+    """The hand tilts 28° (not 40°) towards +y on the Jaco, and with the GoalWall for every
+    PickPlace and the Kinova3's Trashcan; elsewhere 40°."""
     down = np.array([0.0, 0.0, -1.0])
     for task in all_tasks():
-        if task.object != "Plate" or task.obstacle != "GoalWall":
-            continue
-        quick = task.objective == "PickPlace" or (task.robot, task.objective) == (
-            "Kinova3",
-            "Trashcan",
+        if task.object != "Plate" or task.obstacle in ("ObjectWall", "ObjectDoor"):
+            continue  # there some arms take the other rim (the test above)
+        goal_wall = task.obstacle == "GoalWall" and (
+            task.objective == "PickPlace" or (task.robot, task.objective) == ("Kinova3", "Trashcan")
         )
+        quick = task.robot == "Jaco" or goal_wall
         approach = task_script(task).grasp_tilt @ down
         tilt = np.degrees(np.arctan2(approach[1], -approach[2]))
         assert tilt == pytest.approx(28.0 if quick else 40.0), task
