@@ -10,8 +10,9 @@ The controller is composed from the task's elements (`task_script`):
   from above between the discs, the hand upright and turned across the bar
   (`TOPPLED_OBJECTIVES`); Plate: the disc's −y rim pinched with the hand tilted 40° towards +y
   (28° on the Jaco and for some GoalWall tasks; behind an object wall or door, for some arms,
-  the +y rim with the hand tilted towards −y: `PLATE_GOAL_RIM`), where the disc turns in the fingers until it lies along them
-  (`HELD_TURN`), so it is carried tilted, and levelled for the shelf;
+  the +y rim with the hand tilted towards −y: `PLATE_GOAL_RIM`), where the disc turns in the
+  fingers until it lies along them (`HELD_TURN`), so it is carried tilted, and levelled for
+  the shelf;
 - obstacle → route: over ObjectWall and ObjectDoor (the door's posts have no lintel) at a
   clearance height while the hand is on the robot's side of them (the Panda's hand leaning
   back 12° there, so that its forearm, which trails the hand, clears the wall's top); over the
