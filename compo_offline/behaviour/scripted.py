@@ -123,9 +123,7 @@ AT_GRASP: Final = {"Plate": 0.012}
 # its rim. The Shelf keeps 12 mm: at 2 cm the IIWA's ObjectDoor Shelf went from 10 to 8 of 10,
 # and more shelf clearance did not bring it back (BENCHMARKS.md)
 AT_DEPTH: Final = {
-    ("Hollowbox", "PickPlace"): 0.02,
-    ("Hollowbox", "Push"): 0.02,
-    ("Hollowbox", "Trashcan"): 0.02,
+    ("Hollowbox", objective): 0.02 for objective in ("PickPlace", "Push", "Trashcan")
 }
 # how far from the grasp point the grip site may be while it holds the object (default 2.5 cm).
 # The pinched Plate turns in the fingers and its grasp point, 2.5 cm in from the rim, moves away
@@ -556,10 +554,11 @@ class ScriptedExpert:
 
 
 def _act_one(script: TaskScript, row: np.ndarray, fields: dict[str, slice]) -> np.ndarray:
+    task = script.task
     obj = row[fields["obj_pos"]]
     site = row[fields["robot0_eef_pos"]]
     angles = np.arctan2(row[fields["robot0_joint_pos_sin"]], row[fields["robot0_joint_pos_cos"]])
-    jac, site_rotation = site_jacobian(script.task.robot, angles)
+    jac, site_rotation = site_jacobian(task.robot, angles)
     fingers = row[fields["robot0_gripper_qpos"]]
     finger, gap = float(fingers[0]), float(fingers[0] - fingers[1])
     finger_speed = abs(float(row[fields["robot0_gripper_qvel"]][0]))
@@ -581,11 +580,10 @@ def _act_one(script: TaskScript, row: np.ndarray, fields: dict[str, slice]) -> n
     approach = grasp_tilt @ DOWN
     depth = float(error @ approach)
     lateral = math.hypot(*(error - depth * approach))
-    task = script.task
     at_depth = AT_DEPTH.get((task.object, task.objective), 0.012)
     at_grasp = lateral < AT_GRASP.get(task.object, 0.006) and abs(depth) < at_depth
     # the fingers stopped on something: short of closed (or, opening from inside, just off it)
-    lowest = CLOSED_GAP + HELD_GAP.get(script.task.object, 0.004)
+    lowest = CLOSED_GAP + HELD_GAP.get(task.object, 0.004)
     something_held = lowest < gap < 2 * OPEN_FINGER - 0.008
     near = math.hypot(*error) < HELD_RADIUS.get(task.object, 0.025)
     holding = near and something_held and finger_speed < 0.01
