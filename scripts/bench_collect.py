@@ -292,7 +292,9 @@ def update(args: argparse.Namespace) -> None:
     rows = behaviour.steps_per_epoch // len(TASKS)
     blocks = []
     for name in TASKS:
-        reset, _ = make(name).reset(seed=0)
+        env = make(name)
+        reset, _ = env.reset(seed=0)
+        env.close()
         block = np.repeat(reset[None], rows, axis=0)
         block[:, ~ids] += rng.normal(0.0, 0.1, (rows, int((~ids).sum())))
         blocks.append(block)
