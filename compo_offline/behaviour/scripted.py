@@ -129,6 +129,11 @@ AT_DEPTH: Final = {
 # The pinched Plate turns in the fingers and its grasp point, 2.5 cm in from the rim, moves away
 # with it: at 2.5 cm the fingers opened on a Plate still held (Jaco, no obstacle, seed 8)
 HELD_RADIUS: Final = {"Plate": 0.035}
+# the object's origin this far above its rest on the table: off it. The fingers then hold it even
+# while they move: the pinched Plate turning on in the fingers during the lift set them moving,
+# and they opened on a Plate still held (its 64 tasks 497 → 504 of 640 windows, 37 → 41 at
+# target; the other objects level; BENCHMARKS.md)
+LIFTED: Final = 0.01
 # how far short of closed (CLOSED_GAP) the fingers stop on the held object, at least (default
 # 4 mm; the cup, opened from inside, 0.8 mm). The Plate's rim leaves the fingers 0.3 mm short of
 # closed, so for it a closed gripper at the grasp point counts as holding: if nothing is held,
@@ -586,7 +591,8 @@ def _act_one(script: TaskScript, row: np.ndarray, fields: dict[str, slice]) -> n
     lowest = CLOSED_GAP + HELD_GAP.get(task.object, 0.004)
     something_held = lowest < gap < 2 * OPEN_FINGER - 0.008
     near = math.hypot(*error) < HELD_RADIUS.get(task.object, 0.025)
-    holding = near and something_held and finger_speed < 0.01
+    lifted = obj[2] > TABLE_Z - OBJECTS[task.object].bottom + LIFTED
+    holding = near and something_held and (finger_speed < 0.01 or lifted)
 
     take, tilt = script.take, grasp_tilt
     if script.done(obj):

@@ -288,6 +288,25 @@ def test_a_turned_plate_is_still_held_3_cm_from_its_grasp_point() -> None:
             assert expert.act(row[None])[0, 7] == (1 if held else -1), (name, off)
 
 
+def test_moving_fingers_hold_an_object_off_the_table() -> None:
+    """Fingers half closed on something, the grip site 1.5 cm beside the Box's grasp point (off
+    the approach line, so not about to close there): still, they hold it (+1) on the table and
+    lifted 2 cm; moving, as when the object turns in them, they hold it only lifted, and on the
+    table they open (−1) to take it again."""
+    layout = observation_layout(True)
+    expert = ScriptedExpert([Task("IIWA", "Box", "None", "PickPlace")])
+    rest = np.array([0.1, -0.26, 0.85])
+    for lift, finger_speed, grip in ((0, 0, 1), (0.02, 0, 1), (0, 0.05, -1), (0.02, 0.05, 1)):
+        row = np.zeros(layout.dim)
+        row[layout.fields["robot0_joint_pos_cos"]] = 1.0
+        row[layout.fields["obj_quat"]] = [0.0, 0.0, 0.0, 1.0]
+        obj = rest + np.array([0.0, 0.0, lift])
+        row[layout.fields["obj_pos"]] = obj
+        row[layout.fields["robot0_eef_pos"]] = obj + np.array([0.015, 0.0, 0.005])
+        row[layout.fields["robot0_gripper_qvel"]] = [finger_speed, -finger_speed]
+        assert expert.act(row[None])[0, 7] == grip, (lift, finger_speed)
+
+
 def test_the_hand_turns_across_the_bar_the_shorter_way() -> None:
     """Of the two hand turns that close the fingers across a lying bar, the nearer one."""
     for hand_deg, bar_deg, expected_deg in (
