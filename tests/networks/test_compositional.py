@@ -15,6 +15,7 @@ from compo_offline.networks.compositional import (
     CompositionalNetwork,
     Routes,
     Routing,
+    select_rows,
     shared_routing,
 )
 from compo_offline.tasks import COMPOSITIONAL_CHAIN, all_tasks, observation_layout
@@ -285,3 +286,19 @@ def test_a_critic_at_action_sets_equals_the_critic_on_repeated_states(
     expected = torch.autograd.grad((repeated * weights).sum(), list(critic.parameters()))
     for grad, want in zip(grads, expected, strict=True):
         torch.testing.assert_close(grad, want, atol=1e-10, rtol=0)
+
+
+@pytest.mark.parametrize("grad", [True, False])
+def test_select_rows_gathers_and_routes_the_gradient_back(grad: bool) -> None:
+    """Rows 2, 0 and a padding read of row 0 from 3 rows: the gather, and (with a gradient) each
+    input row's gradient from the one output row that reads it (row 1 is read by none)."""
+    rows = torch.arange(6.0).view(3, 2).requires_grad_(grad)
+    index = torch.tensor([2, 0, 0])
+    inverse = torch.tensor([1, 3, 0])  # output row reading input row j; 3 = none
+    out = select_rows(rows, index, inverse, True)
+    assert torch.equal(out, torch.tensor([[4.0, 5.0], [0.0, 1.0], [0.0, 1.0]]))
+    assert out.requires_grad is grad
+    if grad:
+        out.backward(torch.tensor([[1.0, 2.0], [3.0, 4.0], [5.0, 6.0]]))
+        assert rows.grad is not None
+        assert torch.equal(rows.grad, torch.tensor([[3.0, 4.0], [0.0, 0.0], [1.0, 2.0]]))
