@@ -22,7 +22,10 @@ update: where one PPO update's time goes (`MultiTaskPPO.update`, the curve's set
 policy and 128 value iterations) on one epoch's rows of the 4 tasks (their reset observations
 with Gaussian noise on every entry but the task one-hots: the update's cost depends on the rows'
 number and tasks, not their values), by torch profiler op: batched matmuls, tanh forward and
-backward, the grouping's gathers, and the rest.
+backward, the grouping's gathers, and the rest. Then the anchor of the run's 0.5x-bare target:
+the same number of bare `env.step`s through a pool of the 4 tasks (random actions), and the
+most of the bare rate a whole run could reach with its rollout at that rate and an update
+of only its matmuls.
 
     .venv/bin/python scripts/bench_collect.py update --threads 2
 
@@ -262,9 +265,11 @@ def speed(args: argparse.Namespace) -> None:
 
 
 # torch ops of an update by kind: the dense matmuls, the activation, the grouping's gathers
+MATMUL = "matmul (bmm, baddbmm, mm, addmm)"
+TANH = "tanh and its backward"
 UPDATE_OP_KINDS = {
-    "matmul (bmm, baddbmm, mm, addmm)": ("aten::bmm", "aten::baddbmm", "aten::mm", "aten::addmm"),
-    "tanh and its backward": ("aten::tanh", "aten::tanh_backward"),
+    MATMUL: ("aten::bmm", "aten::baddbmm", "aten::mm", "aten::addmm"),
+    TANH: ("aten::tanh", "aten::tanh_backward"),
     "grouping (cat, index_select, index_add)": (
         "aten::cat",
         "aten::index_select",
@@ -329,6 +334,17 @@ def update(args: argparse.Namespace) -> None:
         counted += seconds
         print(f"| {kind} | {seconds:.2f} | {seconds / total:.0%} |")
     print(f"| everything else | {total - counted:.2f} | {(total - counted) / total:.0%} |")
+    # The anchor of the 0.5x-bare target: one epoch's steps through the same pool, random
+    # actions. The update cannot overlap the rollout (on-policy), so even a rollout at that
+    # rate and an update of only some of its ops leave the run at bare_s / (bare_s + ops_s).
+    matmul_s = sum(self_s.get(name, 0.0) for name in UPDATE_OP_KINDS[MATMUL])
+    tanh_s = sum(self_s.get(name, 0.0) for name in UPDATE_OP_KINDS[TANH])
+    for _ in range(args.bare_repeats):
+        bare_s = n / bare_rate(TASKS, args.workers, n)
+        bounds = [bare_s / (bare_s + ops_s) for ops_s in (matmul_s, matmul_s + tanh_s, wall)]
+        print(f"bare env.step, {n} steps in {args.workers} workers: {bare_s:.2f} s; a run at most "
+              "{:.2f} x bare with only the matmuls, {:.2f} x with the matmuls and tanh, "
+              "{:.2f} x with this update".format(*bounds))  # fmt: skip
 
 
 def learning(args: argparse.Namespace) -> None:
@@ -392,6 +408,8 @@ def main() -> None:
     lr.add_argument("--title", default="Multi-task PPO learning run")
     u = sub.add_parser("update")
     u.add_argument("--threads", type=int, default=2, help="torch threads of the update")
+    u.add_argument("--workers", type=int, default=2, help="env workers of the bare anchor")
+    u.add_argument("--bare-repeats", type=int, default=3)
     t = sub.add_parser("throughput")
     t.add_argument("--rows", type=int, default=5000)
     args = parser.parse_args()
