@@ -157,6 +157,13 @@ PLATE_GOAL_RIM: Final = {
     "Jaco": ("PickPlace", "Push", "Trashcan"),
     "Kinova3": ("Push",),
 }
+# The objects that, lifted from table 1, already move towards the goal (short of the table's far
+# edge by their radius and the clearance) instead of straight up first: the Plate's lift to its
+# carry height (over the GoalWall, ~36 cm) took ~180 steps of the 500 (its 64 tasks 504 → 518 of
+# 640 windows, 41 → 44 at target). Every other object lost windows (the Box's and the cup's
+# Shelf, the pushed-over Dumbbell: 1,210 → 1,110 of 1,376 windows in a partial run; the
+# Dumbbell's side grasp 228 → 223 of 320; BENCHMARKS.md)
+MOVED_WHILE_LIFTED: Final = ("Plate",)
 # The objectives whose carry goes over the GoalWall; Push (lifting ends it) and the Shelf (entered
 # low) go round its free end. Round it, the tilted grasps' trailing wrists met the wall (Plate
 # Trashcan: 7 of 12 windows round it, 11 of 12 over it), and the Hollowbox's detour out to the
@@ -254,6 +261,10 @@ class TaskScript:
         far = math.hypot(fx - x, fy - y) > 0.02
         if far:
             if z < carry_z - 0.02 and math.hypot(fx - x, fy - y) > 0.05:
+                if self.task.object in MOVED_WHILE_LIFTED:
+                    # up, and on towards the goal short of table 1's far edge
+                    short = BIN1_POS[1] + BIN1_HALF[1] - radius - CLEARANCE
+                    return np.array([fx, min(fy, max(y, short)), carry_z])
                 return np.array([x, y, carry_z])  # lift before moving
             return np.array([fx, fy, carry_z])
         return np.array([fx, fy, fz])

@@ -168,6 +168,22 @@ def test_held_plate_is_carried_clear_of_the_table_without_ending_push() -> None:
         assert shelf.below < 0.03
 
 
+def test_a_lifted_plate_heads_for_the_goal_short_of_table_1s_far_edge() -> None:
+    """Held on table 1 (edge at y −0.01), the Plate goes up and on towards table 2's centre, in y
+    only as far as its radius and the clearance (3 cm) short of that edge; once past that line
+    it keeps its y until it is up; up, it goes to the goal. The Box goes straight up first."""
+    for name, moves in (("Plate", True), ("Box", False)):
+        script = task_script(Task("IIWA", name, "None", "PickPlace"))
+        short = -0.01 - OBJECTS[name].horizontal_radius - 0.03
+        rest_z = 0.82 - OBJECTS[name].bottom
+        for y, target_y in ((-0.3, short), (short + 0.01, short + 0.01)):
+            target = script.carry_target(np.array([0.15, y, rest_z]))
+            expected = [0.1, target_y, script.carry_z] if moves else [0.15, y, script.carry_z]
+            assert target == pytest.approx(expected), (name, y)
+        up = script.carry_target(np.array([0.15, -0.3, script.carry_z]))
+        assert up == pytest.approx([0.1, 0.18, script.carry_z])
+
+
 def test_plate_behind_object_walls_is_pinched_by_its_goal_side_rim() -> None:
     """The IIWA and the Jaco (the Kinova3 for Push) take the Plate behind an object wall or
     door by its +y rim, the hand tilted towards −y: the −y grasp turned half a turn about z,
