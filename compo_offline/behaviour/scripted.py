@@ -72,6 +72,7 @@ from compo_offline.envs.models import (
 )
 from compo_offline.errors import UserError
 from compo_offline.tasks import ACTION_DIM, Task, observation_layout
+from compo_offline.tasks import OBSTACLES as TASK_OBSTACLES  # names; models' are shapes
 
 JOINT_DELTA: Final = 0.05  # rad per unit action (the env's JOINT_POSITION output range)
 OPEN_FINGER: Final = 0.0115  # left finger joint, opened (its actuator range ends here)
@@ -157,13 +158,14 @@ PLATE_GOAL_RIM: Final = {
     "Jaco": ("PickPlace", "Push", "Trashcan"),
     "Kinova3": ("Push",),
 }
-# The objects that, lifted from table 1, already move towards the goal (short of the table's far
-# edge by their radius and the clearance) instead of straight up first: the Plate's lift to its
-# carry height (over the GoalWall, ~36 cm) took ~180 steps of the 500 (its 64 tasks 504 → 518 of
-# 640 windows, 41 → 44 at target). Every other object lost windows (the Box's and the cup's
-# Shelf, the pushed-over Dumbbell: 1,210 → 1,110 of 1,376 windows in a partial run; the
-# Dumbbell's side grasp 228 → 223 of 320; BENCHMARKS.md)
-MOVED_WHILE_LIFTED: Final = ("Plate",)
+# Per object, the obstacles with which the object, lifted from table 1, already moves towards the
+# goal (short of the table's far edge by its radius and the clearance) instead of straight up
+# first; never the pushed-over Dumbbell. The Plate's lift to its carry height (over the GoalWall,
+# ~36 cm) took ~180 steps of the 500 (its 64 tasks 504 → 518 of 640 windows, 41 → 44 at target).
+# The Dumbbell's side grasp gains round the GoalWall (its Shelf: 22 → 33 of 40 windows) and loses
+# elsewhere (no obstacle: the Kinova3's Shelf 10 → 2); the Box's and the cup's Shelf and the
+# pushed-over Dumbbell lose (1,210 → 1,110 of 1,376 windows in a partial run; BENCHMARKS.md)
+MOVED_WHILE_LIFTED: Final = {"Plate": TASK_OBSTACLES, "Dumbbell": ("GoalWall",)}
 # The objectives whose carry goes over the GoalWall; Push (lifting ends it) and the Shelf (entered
 # low) go round its free end. Round it, the tilted grasps' trailing wrists met the wall (Plate
 # Trashcan: 7 of 12 windows round it, 11 of 12 over it), and the Hollowbox's detour out to the
@@ -261,7 +263,8 @@ class TaskScript:
         far = math.hypot(fx - x, fy - y) > 0.02
         if far:
             if z < carry_z - 0.02 and math.hypot(fx - x, fy - y) > 0.05:
-                if self.task.object in MOVED_WHILE_LIFTED:
+                moved = MOVED_WHILE_LIFTED.get(self.task.object, ())
+                if not self.topple and self.task.obstacle in moved:
                     # up, and on towards the goal short of table 1's far edge
                     short = BIN1_POS[1] + BIN1_HALF[1] - radius - CLEARANCE
                     return np.array([fx, min(fy, max(y, short)), carry_z])

@@ -184,6 +184,26 @@ def test_a_lifted_plate_heads_for_the_goal_short_of_table_1s_far_edge() -> None:
         assert up == pytest.approx([0.1, 0.18, script.carry_z])
 
 
+def test_only_the_side_grasped_dumbbell_moves_while_lifted_and_only_round_the_goal_wall() -> None:
+    """The Dumbbell held from the side at the GoalWall's detour (its Shelf) heads for the shelf
+    as it rises; without an obstacle, or pushed over (GoalWall PickPlace), it goes straight up."""
+    rest_z = 0.82 - OBJECTS["Dumbbell"].bottom
+    short = -0.01 - OBJECTS["Dumbbell"].horizontal_radius - 0.03
+    shelf = task_script(Task("IIWA", "Dumbbell", "GoalWall", "Shelf"))
+    assert shelf.wall_detour_x is not None and not shelf.topple
+    x = shelf.wall_detour_x
+    target = shelf.carry_target(np.array([x, -0.3, rest_z]))
+    assert target == pytest.approx([x, short, shelf.carry_z])
+    for task in (
+        Task("IIWA", "Dumbbell", "None", "Shelf"),
+        Task("IIWA", "Dumbbell", "GoalWall", "PickPlace"),
+    ):
+        script = task_script(task)
+        height = script.over_wall_z if script.over_wall_z is not None else script.carry_z
+        target = script.carry_target(np.array([0.15, -0.3, rest_z]))
+        assert target == pytest.approx([0.15, -0.3, height]), task
+
+
 def test_plate_behind_object_walls_is_pinched_by_its_goal_side_rim() -> None:
     """The IIWA and the Jaco (the Kinova3 for Push) take the Plate behind an object wall or
     door by its +y rim, the hand tilted towards −y: the −y grasp turned half a turn about z,
