@@ -231,6 +231,7 @@ class TaskScript:
     over_z: float | None  # ObjectWall, ObjectDoor: the grip site's height for reaching over it
     over_wall_z: float | None  # GoalWall crossed over: the carry height until the wall is behind
     topple: bool  # the Dumbbell pushed over first, then taken lying
+    rest_z: float  # the object origin's height resting on a table
 
     def done(self, obj: np.ndarray) -> bool:
         """Whether the object is where the objective wants it (the env then pays reward 1)."""
@@ -412,6 +413,7 @@ def task_script(task: Task) -> TaskScript:
         over_z,
         over_wall_z,
         topple,
+        rest_z,
     )
 
 
@@ -605,7 +607,7 @@ def _act_one(script: TaskScript, row: np.ndarray, fields: dict[str, slice]) -> n
     lowest = CLOSED_GAP + HELD_GAP.get(task.object, 0.004)
     something_held = lowest < gap < 2 * OPEN_FINGER - 0.008
     near = math.hypot(*error) < HELD_RADIUS.get(task.object, 0.025)
-    lifted = obj[2] > TABLE_Z - OBJECTS[task.object].bottom + LIFTED
+    lifted = obj[2] > script.rest_z + LIFTED
     holding = near and something_held and (finger_speed < 0.01 or lifted)
 
     take, tilt = script.take, grasp_tilt
