@@ -24,8 +24,8 @@ with Gaussian noise on every entry but the task one-hots: the update's cost depe
 number and tasks, not their values), by torch profiler op: batched matmuls, tanh forward and
 backward, the grouping's gathers, and the rest. Then the anchor of the run's 0.5x-bare target:
 the same number of bare `env.step`s through a pool of the 4 tasks (random actions), and the
-most of the bare rate a whole run could reach with its rollout at that rate and an update
-of only its matmuls.
+most of the bare rate a whole run could reach with its rollout at that rate and an update of
+only its matmuls, of its matmuls and tanh, or of all it took.
 
     .venv/bin/python scripts/bench_collect.py update --threads 2
 
