@@ -287,18 +287,32 @@ def test_topple_pushes_the_top_disc_along_y() -> None:
     assert _topple_target(script, obj, falling, site) == pytest.approx([0.1, -0.28, top_z + 0.06])
 
 
-def test_cup_opens_up_to_2_cm_above_its_grasp_point_but_for_the_shelf() -> None:
-    """The closed fingers 1.6 cm above the Hollowbox's grasp point (3 cm over its origin), on
-    the approach line: they open there (−1) for PickPlace, Push and Trashcan, and go on down,
-    closed (+1), for the Shelf, which opens only within 12 mm."""
+def hand_row(
+    obj: np.ndarray,
+    site: np.ndarray,
+    fingers: tuple[float, float] = (0.0, 0.0),
+    finger_speed: float = 0.0,
+) -> np.ndarray:
+    """A 93-dim observation: arm joints at 0, the object upright at `obj`, the grip site at
+    `site`, the fingers at `fingers` (left, right joint) moving apart at `finger_speed`."""
     layout = observation_layout(True)
     row = np.zeros(layout.dim)
     row[layout.fields["robot0_joint_pos_cos"]] = 1.0
     row[layout.fields["obj_quat"]] = [0.0, 0.0, 0.0, 1.0]
-    obj = np.array([0.1, -0.26, 0.828])
     row[layout.fields["obj_pos"]] = obj
-    row[layout.fields["robot0_eef_pos"]] = obj + np.array([0.0, 0.0, 0.03 + 0.016])
-    row[layout.fields["robot0_gripper_qpos"]] = [-0.0115, 0.0115]  # closed on nothing
+    row[layout.fields["robot0_eef_pos"]] = site
+    row[layout.fields["robot0_gripper_qpos"]] = fingers
+    row[layout.fields["robot0_gripper_qvel"]] = [finger_speed, -finger_speed]
+    return row
+
+
+def test_cup_opens_up_to_2_cm_above_its_grasp_point_but_for_the_shelf() -> None:
+    """The closed fingers 1.6 cm above the Hollowbox's grasp point (3 cm over its origin), on
+    the approach line: they open there (−1) for PickPlace, Push and Trashcan, and go on down,
+    closed (+1), for the Shelf, which opens only within 12 mm."""
+    obj = np.array([0.1, -0.26, 0.828])
+    site = obj + np.array([0.0, 0.0, 0.03 + 0.016])
+    row = hand_row(obj, site, fingers=(-0.0115, 0.0115))  # closed on nothing
     for objective, grip in (("PickPlace", -1), ("Push", -1), ("Trashcan", -1), ("Shelf", 1)):
         action = ScriptedExpert([Task("Jaco", "Hollowbox", "None", objective)]).act(row[None])
         assert action[0, 7] == grip, objective
@@ -308,18 +322,13 @@ def test_a_turned_plate_is_still_held_3_cm_from_its_grasp_point() -> None:
     """Fingers stopped half closed on something (gap 0), the grip site 2 or 3 cm beside the
     grasp point: the Plate, which turns in the fingers, is held at both and carried (+1); the
     Box only at 2 cm, and at 3 cm the fingers open (−1) to take it again."""
-    layout = observation_layout(True)
     obj = np.array([0.1, -0.26, 0.84])
     for name, grasp, holds_at_3_cm in (
         ("Plate", (0.0, -0.035, 0.02), True),
         ("Box", (0, 0, 0.005), False),
     ):
         for off, held in ((0.02, True), (0.03, holds_at_3_cm)):
-            row = np.zeros(layout.dim)
-            row[layout.fields["robot0_joint_pos_cos"]] = 1.0
-            row[layout.fields["obj_quat"]] = [0.0, 0.0, 0.0, 1.0]
-            row[layout.fields["obj_pos"]] = obj
-            row[layout.fields["robot0_eef_pos"]] = obj + np.array(grasp) + np.array([off, 0, 0])
+            row = hand_row(obj, obj + np.array(grasp) + np.array([off, 0, 0]))
             expert = ScriptedExpert([Task("IIWA", name, "None", "PickPlace")])
             assert expert.act(row[None])[0, 7] == (1 if held else -1), (name, off)
 
@@ -329,17 +338,11 @@ def test_moving_fingers_hold_an_object_off_the_table() -> None:
     the approach line, so not about to close there): still, they hold it (+1) on the table and
     lifted 2 cm; moving, as when the object turns in them, they hold it only lifted, and on the
     table they open (−1) to take it again."""
-    layout = observation_layout(True)
     expert = ScriptedExpert([Task("IIWA", "Box", "None", "PickPlace")])
     rest = np.array([0.1, -0.26, 0.85])
     for lift, finger_speed, grip in ((0, 0, 1), (0.02, 0, 1), (0, 0.05, -1), (0.02, 0.05, 1)):
-        row = np.zeros(layout.dim)
-        row[layout.fields["robot0_joint_pos_cos"]] = 1.0
-        row[layout.fields["obj_quat"]] = [0.0, 0.0, 0.0, 1.0]
         obj = rest + np.array([0.0, 0.0, lift])
-        row[layout.fields["obj_pos"]] = obj
-        row[layout.fields["robot0_eef_pos"]] = obj + np.array([0.015, 0.0, 0.005])
-        row[layout.fields["robot0_gripper_qvel"]] = [finger_speed, -finger_speed]
+        row = hand_row(obj, obj + np.array([0.015, 0.0, 0.005]), finger_speed=finger_speed)
         assert expert.act(row[None])[0, 7] == grip, (lift, finger_speed)
 
 
