@@ -134,8 +134,8 @@ def select_rows(
 ) -> torch.Tensor:
     """Rows `index` of `rows`, differentiable through `inverse` (see `_SelectRows`)."""
     if not (rows.requires_grad and torch.is_grad_enabled()):
-        # no gradient to route: the plain gather, without the ~16 µs an autograd Function's
-        # apply costs per call (a PPO rollout makes four such calls a step)
+        # no gradient to route: the plain gather, without an autograd Function's per-call
+        # overhead (a PPO rollout makes four such calls a step)
         return rows.index_select(0, index)
     return cast(torch.Tensor, _SelectRows.apply(rows, index, inverse, inverse_has_end))
 
