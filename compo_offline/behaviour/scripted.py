@@ -158,6 +158,22 @@ PLATE_GOAL_RIM: Final = {
     "Jaco": ("PickPlace", "Push", "Trashcan"),
     "Kinova3": ("Push",),
 }
+# Behind an object wall or door, the Plate pinched by its −y rim (not `PLATE_GOAL_RIM`) with the
+# grasp turned about the vertical by this angle, per (robot, obstacle): the rim pinched turns
+# towards −x, the robot's side, and the trailing wrist with it. At the far end of the Plate's
+# range (x ≈ 0.15, y ≈ −0.32) the Kinova3's elbow straightened ~6 cm short of the rim (its
+# PickPlace, Trashcan and Shelf there: 33 → 59 of 60 windows at −20°; at −30° the door's post
+# stopped it: 0 of 30); the Panda's PickPlace and Trashcan behind the wall reached the bin too
+# late there (16 → 20 of 20 at −10°; at the door the Panda fell 40 → 9 of 40 windows); the
+# Jaco's Shelf 11 → 17 of 20. Measured at 10 seeds (BENCHMARKS.md); the IIWA's Shelf, its only
+# −y rim there, gained at most 2 windows of 20 (+10° or +20°) and is left unturned
+PLATE_RIM_YAW: Final = {
+    ("Kinova3", "ObjectWall"): math.radians(-20),
+    ("Kinova3", "ObjectDoor"): math.radians(-20),
+    ("Panda", "ObjectWall"): math.radians(-10),
+    ("Jaco", "ObjectWall"): math.radians(-30),
+    ("Jaco", "ObjectDoor"): math.radians(-10),
+}
 # Per object, the obstacles with which the object, lifted from table 1, already moves towards the
 # goal (short of the table's far edge by its radius and the clearance) instead of straight up
 # first; never the pushed-over Dumbbell. The Plate's lift to its carry height (over the GoalWall,
@@ -343,6 +359,12 @@ def task_script(task: Task) -> TaskScript:
             grasp = (-grasp[0], -grasp[1], grasp[2])
             grasp_tilt = half_turn @ grasp_tilt @ half_turn.T
             held_turn = half_turn @ held_turn @ half_turn.T
+        elif (task.robot, task.obstacle) in PLATE_RIM_YAW:
+            # the grasp turned about the vertical: the rim pinched nearer the robot's side
+            yaw = _turn(2, PLATE_RIM_YAW[task.robot, task.obstacle])
+            grasp = tuple(yaw @ np.array(grasp))
+            grasp_tilt = yaw @ grasp_tilt @ yaw.T
+            held_turn = yaw @ held_turn @ yaw.T
     upright_hand = topple or task.object in ("Box", "Hollowbox")
     if task.obstacle in ("ObjectWall", "ObjectDoor") and upright_hand:
         grasp_tilt = _turn(1, WALL_LEAN.get(task.robot, 0.0)) @ grasp_tilt

@@ -204,10 +204,19 @@ def test_only_the_side_grasped_dumbbell_moves_while_lifted_and_only_round_the_go
         assert target == pytest.approx([0.15, -0.3, height]), task
 
 
-def test_plate_behind_object_walls_is_pinched_by_its_goal_side_rim() -> None:
-    """The IIWA and the Jaco (the Kinova3 for Push) take the Plate behind an object wall or
-    door by its +y rim, the hand tilted towards −y: the −y grasp turned half a turn about z,
-    so it reaches as far below the origin; the Panda and the Shelf keep the −y rim."""
+def test_plate_behind_object_walls_is_pinched_by_its_goal_side_rim_or_turned_to_the_robot() -> None:
+    """Behind an object wall or door the IIWA and the Jaco (the Kinova3 for Push) take the Plate
+    by its +y rim, the hand tilted towards −y. The others take the −y rim, some arms that rim
+    turned about z towards −x (the Kinova3 20°, the Panda behind the wall 10°, the Jaco's Shelf
+    30° behind the wall and 10° at the door). The hand always tilts towards the disc's centre;
+    unturned, the object reaches as far below its origin as without the wall."""
+    turned_to_robot = {
+        ("Kinova3", "ObjectWall"): 20,
+        ("Kinova3", "ObjectDoor"): 20,
+        ("Panda", "ObjectWall"): 10,
+        ("Jaco", "ObjectWall"): 30,
+        ("Jaco", "ObjectDoor"): 10,
+    }
     down = np.array([0.0, 0.0, -1.0])
     for task in all_tasks():
         if task.object != "Plate" or task.obstacle not in ("ObjectWall", "ObjectDoor"):
@@ -217,12 +226,16 @@ def test_plate_behind_object_walls_is_pinched_by_its_goal_side_rim() -> None:
         goal_rim = task.objective != "Shelf" and (
             task.robot in ("IIWA", "Jaco") or (task.robot, task.objective) == ("Kinova3", "Push")
         )
-        sign = -1.0 if goal_rim else 1.0
-        assert script.grasp == pytest.approx((0.0, sign * -0.035, 0.02))
+        # the pinched rim's direction from the disc's centre, about z from +x
+        rim = 90.0 if goal_rim else -90.0 - turned_to_robot.get((task.robot, task.obstacle), 0)
+        c, s = np.cos(np.radians(rim)), np.sin(np.radians(rim))
+        assert script.grasp == pytest.approx((0.035 * c, 0.035 * s, 0.02), abs=1e-12), task
         approach = script.grasp_tilt @ down
         tilt = np.radians(28 if task.robot == "Jaco" else 40)
-        assert approach == pytest.approx([0.0, sign * np.sin(tilt), -np.cos(tilt)])
-        assert script.below == pytest.approx(no_wall.below)
+        expected = [-c * np.sin(tilt), -s * np.sin(tilt), -np.cos(tilt)]
+        assert approach == pytest.approx(expected, abs=1e-12), task
+        if rim in (90.0, -90.0):  # turned, the stem's box corners reach a little differently
+            assert script.below == pytest.approx(no_wall.below)
 
 
 def test_plate_tilt_is_28_degrees_on_the_jaco_and_for_some_goal_wall_tasks() -> None:
