@@ -162,11 +162,11 @@ PLATE_GOAL_RIM: Final = {
 # grasp turned about the vertical by this angle, per (robot, obstacle): the rim pinched turns
 # towards −x, the robot's side, and the trailing wrist with it. At the far end of the Plate's
 # range (x ≈ 0.15, y ≈ −0.32) the Kinova3's elbow straightened ~6 cm short of the rim (its
-# PickPlace, Trashcan and Shelf there: 33 → 59 of 60 windows at −20°; at −30° the door's post
-# stopped it: 0 of 30); the Panda's PickPlace and Trashcan behind the wall reached the bin too
+# PickPlace, Trashcan and Shelf there: 33 → 59 of 60 windows at −20°; at −30° its wrist rested
+# on the door: 0 of 30); the Panda's PickPlace and Trashcan behind the wall reached the bin too
 # late there (16 → 20 of 20 at −10°; at the door the Panda fell 40 → 9 of 40 windows); the
 # Jaco's Shelf 11 → 17 of 20. Measured at 10 seeds (BENCHMARKS.md); the IIWA's Shelf, its only
-# −y rim there, gained at most 2 windows of 20 (+10° or +20°) and is left unturned
+# −y rim there, gained at most 2 windows (at the door, at +10° or +20°) and is left unturned
 PLATE_RIM_YAW: Final = {
     ("Kinova3", "ObjectWall"): math.radians(-20),
     ("Kinova3", "ObjectDoor"): math.radians(-20),
