@@ -6,8 +6,8 @@ The controller is composed from the task's elements (`task_script`):
   side, the hand tilted 58° so the fingers pass under the top disc and that approach turned 30°
   about the vertical (the Panda's wrist reaches the tilt only so), or, with an obstacle and
   for every objective but the Shelf (and for the Panda's Push without one), the Dumbbell
-  pushed over first (the closed hand against its top disc, along +y) and its lying bar taken
-  from above between the discs, the hand upright and turned across the bar
+  pushed over first (the closed hand against its top disc, along +y: `PUSH_TURN`) and its
+  lying bar taken from above between the discs, the hand upright and turned across the bar
   (`TOPPLED_OBJECTIVES`); Plate: the disc's −y rim pinched with the hand tilted 40° towards +y
   (28° on the Jaco and for some GoalWall tasks; behind an object wall or door, for some arms,
   the +y rim with the hand tilted towards −y: `PLATE_GOAL_RIM`), where the disc turns in the
@@ -199,7 +199,12 @@ TOPPLED_OBJECTIVES: Final = ("PickPlace", "Push", "Trashcan")
 # over too slowly (10 → 4 of 10), and the other tasks are at 9-10 of 10 with the side grasp
 TOPPLED_WITHOUT_OBSTACLE: Final = (("Panda", "Push"),)
 DUMBBELL_TOP: Final = 0.045  # the top disc's centre above the Dumbbell's origin (object frame)
-PUSH: Final = (0.0, 1.0, 0.0)  # the push's direction
+# The push's direction: +y, turned towards +x by this angle per arm. Along +y the Kinova3's push
+# stalled at the far end of the Dumbbell's range (y ≈ −0.28 to −0.31): the Dumbbell leaned
+# (its axis up to ~14° off vertical) and stood back up (ObjectDoor, seed 6). Turned 20° (or
+# 30°), its 9 pushed-over tasks with an obstacle: 51 → 80 of 90 windows (the GoalWall Push stays
+# at 0). The other arms did worse turned (the Jaco's 9: 68 → 30 at 20°, 0 at −15°; BENCHMARKS.md)
+PUSH_TURN: Final = {"Kinova3": math.radians(20)}
 # the hand turned about the vertical for the push, so that it is turned across the bar that
 # the push lays along +y before it comes to take it (the arms turn the hand ~0.006 rad a step)
 TOPPLE_YAW: Final = math.radians(90)
@@ -614,7 +619,7 @@ def _act_one(script: TaskScript, row: np.ndarray, fields: dict[str, slice]) -> n
             return _action(jac, site_rotation, site, target, grasp_tilt, 1.0)
         across = _turn(2, across_bar(site_rotation, bar))
         grasp_point = obj + np.array(script.grasp)
-        # the script's tilts are for a bar along PUSH: turned to the bar as it lies
+        # the script's tilts are for a bar along y: turned to the bar as it lies
         grasp_tilt = grasp_tilt @ _turn(2, -TOPPLE_YAW) @ across
         carry_tilt = carry_tilt @ _turn(2, -TOPPLE_YAW) @ across
     else:
@@ -696,14 +701,20 @@ def _route(script: TaskScript, site: np.ndarray, hover: np.ndarray, lateral: flo
     return target
 
 
+def push_direction(robot: str) -> np.ndarray:
+    """The direction (world, horizontal) in which `robot` pushes the upright Dumbbell over."""
+    turn = PUSH_TURN.get(robot, 0.0)
+    return np.array([math.sin(turn), math.cos(turn), 0.0])
+
+
 def _topple_target(
     script: TaskScript, obj: np.ndarray, rotation: np.ndarray, site: np.ndarray
 ) -> np.ndarray:
     """Where the closed hand goes to push the upright Dumbbell over: beside its top disc, then
-    along `PUSH`; once it is falling, up out of its way."""
+    along `push_direction`; once it is falling, up out of its way."""
     up = math.copysign(1.0, rotation[2, 2])  # the Dumbbell is the same either way up
     top = obj + rotation @ np.array([0.0, 0.0, up * DUMBBELL_TOP])
-    push = np.array(PUSH)
+    push = push_direction(script.task.robot)
     push_from = top - PUSH_BACK * push + np.array([0.0, 0.0, PUSH_HEIGHT])
     if abs(rotation[2, 2]) < UPRIGHT:
         return np.array([site[0], site[1], top[2] + HOVER])

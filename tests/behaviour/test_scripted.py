@@ -276,13 +276,16 @@ def test_dumbbell_is_pushed_over_with_an_obstacle_except_for_the_shelf() -> None
             assert script.carry_z < lift_limit - 0.02
 
 
-def test_topple_pushes_the_top_disc_along_y() -> None:
-    """The push's waypoints on hand-built states: beside the top disc (7.5 cm towards −y, 1 cm
-    below its centre), then 3 cm past it; a falling Dumbbell is left alone."""
-    script = task_script(Task.parse("IIWA_Dumbbell_GoalWall_PickPlace"))
+@pytest.mark.parametrize(("robot", "turn"), [("IIWA", 0.0), ("Kinova3", 20.0)])
+def test_topple_pushes_the_top_disc_along_y_or_turned_towards_x(robot: str, turn: float) -> None:
+    """The push's waypoints on hand-built states: beside the top disc (7.5 cm back from it
+    along the push, 1 cm below its centre), then 3 cm past it; a falling Dumbbell is left
+    alone. The push is along +y, the Kinova3's turned 20° towards +x."""
+    script = task_script(Task(robot, "Dumbbell", "GoalWall", "PickPlace"))
+    push = np.array([np.sin(np.radians(turn)), np.cos(np.radians(turn)), 0.0])
     obj = np.array([0.1, -0.3, 0.872])
     top = obj + np.array([0.0, 0.0, 0.045])
-    beside = top + np.array([0.0, -0.075, -0.01])
+    beside = top - 0.075 * push + np.array([0.0, 0.0, -0.01])
     above = beside + np.array([0.0, 0.0, 0.06])
     upright, upside_down = np.eye(3), _turn(0, np.pi)
     for rotation in (upright, upside_down):
@@ -290,9 +293,9 @@ def test_topple_pushes_the_top_disc_along_y() -> None:
         assert _topple_target(script, obj, rotation, far) == pytest.approx(above)
         near = beside + np.array([0.003, 0.0, 0.03])
         assert _topple_target(script, obj, rotation, near) == pytest.approx(beside)
-        pushing = beside + np.array([0.0, 0.02, 0.0])
+        pushing = beside + 0.02 * push
         assert _topple_target(script, obj, rotation, pushing) == pytest.approx(
-            top + np.array([0, 0.03, -0.01])
+            top + 0.03 * push + np.array([0, 0, -0.01])
         )
     falling = _turn(0, np.radians(-50))
     site = np.array([0.1, -0.28, 0.93])
