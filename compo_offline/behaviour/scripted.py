@@ -275,8 +275,11 @@ class TaskScript:
         carry_z = self.carry_z
         wall_y = OBSTACLE_POSES["GoalWall"][0][1]
         radius = OBJECTS[self.task.object].horizontal_radius
-        if self.over_wall_z is not None and y < wall_y + radius + 2 * CLEARANCE:
-            carry_z = self.over_wall_z  # down to the carry height once over the wall
+        if self.over_wall_z is not None and y < wall_y + radius + CLEARANCE:
+            # down to the carry height once the object is past the wall by the clearance (by
+            # twice that, the Jaco's GoalWall PickPlace of the Dumbbell and the Plate and the
+            # Kinova3's of the Plate ran out of time over the bin on 3 of 30 windows more)
+            carry_z = self.over_wall_z
         if self.wall_detour_x is not None and y < wall_y + radius + CLEARANCE:
             # the wall's far end first, then along it
             if x < self.wall_detour_x - 0.015:

@@ -122,6 +122,19 @@ def test_waypoints_clear_the_fixtures() -> None:
             assert origin_z < TRASHCAN_POS[2] + 0.105 < origin_z + script.grasp[2]
 
 
+def test_carried_over_the_goal_wall_it_comes_down_3_cm_past_it() -> None:
+    """Over the GoalWall the held object stays at the over-wall height until its near edge is
+    3 cm (the clearance) past the wall's face (y −0.01), then heads down to the carry height."""
+    wall_y, clearance = -0.01, 0.03
+    for name in ("IIWA_Box_GoalWall_PickPlace", "Jaco_Plate_GoalWall_Trashcan"):
+        script = task_script(Task.parse(name))
+        edge = wall_y + OBJECTS[script.task.object].horizontal_radius + clearance
+        assert script.over_wall_z is not None
+        for y, height in ((edge - 0.002, script.over_wall_z), (edge + 0.002, script.carry_z)):
+            target = script.carry_target(np.array([0.1, y, script.over_wall_z]))
+            assert target == pytest.approx([0.1, 0.18, height]), (name, y)
+
+
 def test_dumbbell_enters_the_shelf_wrist_last() -> None:
     """Carried into the shelf, the tilted hand points at it (+y), so its wrist trails away."""
     for robot in ("IIWA", "Panda"):
