@@ -103,6 +103,14 @@ PLATE_QUICK_TILTED: Final = (
 DUMBBELL_TILT: Final = math.radians(58)  # about y: the fingers clear the top disc from 54°
 # then about z, the approach turned from +x towards +y: the Panda's wrist reaches the tilt
 DUMBBELL_YAW: Final = math.radians(30)
+# Behind the ObjectDoor the side grasp (the Dumbbell's Shelf) is turned by where the Dumbbell
+# stands: placed beyond this y, past the door opening's centre (y −0.26) from the table's near
+# side, it is taken unturned, the trailing wrist passing through the opening; turned 30°, the
+# wrist met the door's −y post (Jaco, seed 0). Nearer, it is turned `DUMBBELL_YAW`, the IIWA
+# 20° (`DOOR_NEAR_YAW`). Its four tasks, 10 seeds: 7 → 19 of 40 windows (the Jaco 4 → 10, whose
+# far placements all failed turned and its near ones unturned; the IIWA 0 → 6; BENCHMARKS.md)
+DOOR_FAR_Y: Final = -0.235
+DOOR_NEAR_YAW: Final = {"IIWA": math.radians(20)}
 SHELF_PITCH: Final = math.radians(60)  # the hand towards the shelf, about x
 PLATE_SHELF_TILT: Final = math.radians(85)  # the Plate's carry into the shelf, about x
 # carried this far above the shelf's floor (default 1.5 cm). The cup 8 mm: at 1.5 cm its rim
@@ -253,6 +261,13 @@ class TaskScript:
     over_wall_z: float | None  # GoalWall crossed over: the carry height until the wall is behind
     topple: bool  # the Dumbbell pushed over first, then taken lying
     rest_z: float  # the object origin's height resting on a table
+    far_grasp_tilt: np.ndarray | None  # `grasp_tilt` for the object beyond `DOOR_FAR_Y`
+
+    def grasp_tilt_at(self, obj: np.ndarray) -> np.ndarray:
+        """The hand's tilt to take the object where it stands (its origin `obj`)."""
+        if self.far_grasp_tilt is not None and obj[1] < DOOR_FAR_Y:
+            return self.far_grasp_tilt
+        return self.grasp_tilt
 
     def done(self, obj: np.ndarray) -> bool:
         """Whether the object is where the objective wants it (the env then pays reward 1)."""
@@ -373,6 +388,11 @@ def task_script(task: Task) -> TaskScript:
             grasp = tuple(yaw @ np.array(grasp))
             grasp_tilt = yaw @ grasp_tilt @ yaw.T
             held_turn = yaw @ held_turn @ yaw.T
+    far_grasp_tilt = None
+    if task.object == "Dumbbell" and not topple and task.obstacle == "ObjectDoor":
+        side = _turn(1, -DUMBBELL_TILT)
+        grasp_tilt = _turn(2, DOOR_NEAR_YAW.get(task.robot, DUMBBELL_YAW)) @ side
+        far_grasp_tilt = side
     upright_hand = topple or task.object in ("Box", "Hollowbox")
     if task.obstacle in ("ObjectWall", "ObjectDoor") and upright_hand:
         grasp_tilt = _turn(1, WALL_LEAN.get(task.robot, 0.0)) @ grasp_tilt
@@ -444,6 +464,7 @@ def task_script(task: Task) -> TaskScript:
         over_wall_z,
         topple,
         rest_z,
+        far_grasp_tilt,
     )
 
 
@@ -614,7 +635,7 @@ def _act_one(script: TaskScript, row: np.ndarray, fields: dict[str, slice]) -> n
     finger, gap = float(fingers[0]), float(fingers[0] - fingers[1])
     finger_speed = abs(float(row[fields["robot0_gripper_qvel"]][0]))
     rotation = _quat_matrix(row[fields["obj_quat"]])
-    grasp_tilt, carry_tilt = script.grasp_tilt, script.carry_tilt
+    grasp_tilt, carry_tilt = script.grasp_tilt_at(obj), script.carry_tilt
     if script.topple:
         bar = rotation[:, 2]
         if abs(bar[2]) > LYING and not script.done(obj):

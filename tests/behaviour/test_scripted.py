@@ -145,6 +145,29 @@ def test_dumbbell_enters_the_shelf_wrist_last() -> None:
         assert (script.carry_tilt @ script.grasp_tilt.T)[2] == pytest.approx([0, 0, 1])
 
 
+def test_dumbbell_behind_the_door_is_taken_unturned_beyond_the_openings_centre() -> None:
+    """The Dumbbell's side grasp comes from the robot's side tilted 58°, turned 30° about the
+    vertical towards +y (the IIWA's 20° behind the door). Behind the door, placed beyond
+    y −0.235 (the opening's centre is at −0.26), it is not turned; elsewhere the turn does not
+    depend on where the Dumbbell stands."""
+    down = np.array([0.0, 0.0, -1.0])
+
+    def approach(yaw: float) -> list[float]:
+        tilt, turn = np.radians(58), np.radians(yaw)
+        return [np.sin(tilt) * np.cos(turn), np.sin(tilt) * np.sin(turn), -np.cos(tilt)]
+
+    near, far = np.array([0.15, -0.2, 0.868]), np.array([0.15, -0.29, 0.868])
+    for robot in ("IIWA", "Jaco", "Kinova3", "Panda"):
+        door = task_script(Task(robot, "Dumbbell", "ObjectDoor", "Shelf"))
+        near_yaw = 20 if robot == "IIWA" else 30
+        assert door.grasp_tilt_at(near) @ down == pytest.approx(approach(near_yaw)), robot
+        assert door.grasp_tilt_at(far) @ down == pytest.approx(approach(0)), robot
+        for obstacle in ("None", "ObjectWall", "GoalWall"):
+            script = task_script(Task(robot, "Dumbbell", obstacle, "Shelf"))
+            for obj in (near, far):
+                assert script.grasp_tilt_at(obj) @ down == pytest.approx(approach(30)), obstacle
+
+
 def test_only_the_panda_leans_behind_object_walls() -> None:
     """Behind an object wall or door the Panda's hand leans back (wrist towards +x), upright
     for the other arms and without a wall."""
