@@ -95,11 +95,15 @@ PLATE_QUICK_TILT: Final = math.radians(28)
 # windows, behind object walls 60 → 78 of 120, the GoalWall's level; at 34°, 27 of 40 without an
 # obstacle). The Kinova3 gained 2 windows of 120 at 28° and is left at 40°
 PLATE_ARM_TILT: Final = {"Jaco": PLATE_QUICK_TILT}
-# the (robot, objective) pairs that tilt the Plate 28° with the GoalWall
-PLATE_QUICK_TILTED: Final = (
-    *((robot, "PickPlace") for robot in ("IIWA", "Jaco", "Kinova3", "Panda")),
-    ("Kinova3", "Trashcan"),
-)
+# The (robot, objective) pairs that tilt the Plate less with the GoalWall, and by how much:
+# 28°, the IIWA's PickPlace 24° (at 28° its pinch closed slowly, the finger gap 0.023 →
+# 0.015 in 120 steps on seed 9: 6 of 10; 9 of 10 at 22°-26°, 8 at 20°, 0 at 32°; the Jaco's
+# and the Panda's did worse at 24°, 8 → 6 and 8 → 4; BENCHMARKS.md)
+PLATE_QUICK_TILTED: Final = {
+    ("IIWA", "PickPlace"): math.radians(24),
+    **{(robot, "PickPlace"): PLATE_QUICK_TILT for robot in ("Jaco", "Kinova3", "Panda")},
+    ("Kinova3", "Trashcan"): PLATE_QUICK_TILT,
+}
 DUMBBELL_TILT: Final = math.radians(58)  # about y: the fingers clear the top disc from 54°
 # then about z, the approach turned from +x towards +y: the Panda's wrist reaches the tilt
 DUMBBELL_YAW: Final = math.radians(30)
@@ -369,7 +373,11 @@ def task_script(task: Task) -> TaskScript:
         held_turn = _turn(0, math.pi / 2)  # the lying bar along y, as the push leaves it
     elif task.object == "Plate":
         quick = task.obstacle == "GoalWall" and (task.robot, objective) in PLATE_QUICK_TILTED
-        tilt = PLATE_QUICK_TILT if quick else PLATE_ARM_TILT.get(task.robot, PLATE_TILT)
+        tilt = (
+            PLATE_QUICK_TILTED[task.robot, objective]
+            if quick
+            else PLATE_ARM_TILT.get(task.robot, PLATE_TILT)
+        )
         if tilt != PLATE_TILT:
             grasp_tilt = _turn(0, tilt)
             # the disc taken to lie along the fingers, as measured at 40° (not measured at 28°)
