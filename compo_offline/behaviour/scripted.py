@@ -96,12 +96,15 @@ PLATE_QUICK_TILT: Final = math.radians(28)
 # obstacle). The Kinova3 gained 2 windows of 120 at 28° and is left at 40°
 PLATE_ARM_TILT: Final = {"Jaco": PLATE_QUICK_TILT}
 # The (robot, objective) pairs that tilt the Plate less with the GoalWall, and by how much:
-# 28°, the IIWA's PickPlace 24° (at 28° its pinch closed slowly, the finger gap 0.023 →
-# 0.015 in 120 steps on seed 9: 6 of 10; 9 of 10 at 22°-26°, 8 at 20°, 0 at 32°; the Jaco's
-# and the Panda's did worse at 24°, 8 → 6 and 8 → 4; BENCHMARKS.md)
+# 28°, the IIWA's PickPlace 24° and the Panda's 30°. At 28° the IIWA's pinch closed slowly (the
+# finger gap 0.023 → 0.015 in 120 steps on seed 9): 6 of 10, and 14 of 20 on seeds 10-29; at
+# 24° 9 of 10 and 20 of 20 (9 at 22° and 26°, 8 at 20°, 0 at 32°). The Panda: 8 → 10 of 10 at
+# 30° (8 at 32°, 5 at 36°, 4 at 24°), 20 of 20 on seeds 10-29 at either. The Jaco's did worse
+# at 24° and 30° (8 → 6 and 7; BENCHMARKS.md)
 PLATE_QUICK_TILTED: Final = {
     ("IIWA", "PickPlace"): math.radians(24),
-    **{(robot, "PickPlace"): PLATE_QUICK_TILT for robot in ("Jaco", "Kinova3", "Panda")},
+    ("Panda", "PickPlace"): math.radians(30),
+    **{(robot, "PickPlace"): PLATE_QUICK_TILT for robot in ("Jaco", "Kinova3")},
     ("Kinova3", "Trashcan"): PLATE_QUICK_TILT,
 }
 DUMBBELL_TILT: Final = math.radians(58)  # about y: the fingers clear the top disc from 54°

@@ -276,7 +276,7 @@ def test_plate_behind_object_walls_is_pinched_by_its_goal_side_rim_or_turned_to_
 
 def test_plate_tilt_is_28_degrees_on_the_jaco_and_for_some_goal_wall_tasks() -> None:
     """The hand tilts 28° (not 40°) towards +y on the Jaco, and with the GoalWall for every
-    PickPlace (the IIWA's 24°) and the Kinova3's Trashcan; elsewhere 40°."""
+    PickPlace (the IIWA's 24°, the Panda's 30°) and the Kinova3's Trashcan; elsewhere 40°."""
     down = np.array([0.0, 0.0, -1.0])
     for task in all_tasks():
         if task.object != "Plate" or task.obstacle in ("ObjectWall", "ObjectDoor"):
@@ -287,8 +287,8 @@ def test_plate_tilt_is_28_degrees_on_the_jaco_and_for_some_goal_wall_tasks() -> 
         expected = 40.0
         if task.robot == "Jaco" or goal_wall:
             expected = 28.0
-        if goal_wall and task.robot == "IIWA":
-            expected = 24.0
+        if goal_wall and task.objective == "PickPlace":
+            expected = {"IIWA": 24.0, "Panda": 30.0}.get(task.robot, expected)
         approach = task_script(task).grasp_tilt @ down
         tilt = np.degrees(np.arctan2(approach[1], -approach[2]))
         assert tilt == pytest.approx(expected), task
