@@ -95,17 +95,20 @@ PLATE_QUICK_TILT: Final = math.radians(28)
 # windows, behind object walls 60 → 78 of 120, the GoalWall's level; at 34°, 27 of 40 without an
 # obstacle). The Kinova3 gained 2 windows of 120 at 28° and is left at 40°
 PLATE_ARM_TILT: Final = {"Jaco": PLATE_QUICK_TILT}
-# The (robot, objective) pairs that tilt the Plate less with the GoalWall, and by how much:
-# 28°, the IIWA's PickPlace 24° and the Panda's 30°. At 28° the IIWA's pinch closed slowly (the
-# finger gap 0.023 → 0.015 in 120 steps on seed 9): 6 of 10, and 14 of 20 on seeds 10-29; at
-# 24° 9 of 10 and 20 of 20 (9 at 22° and 26°, 8 at 20°, 0 at 32°). The Panda: 8 → 10 of 10 at
-# 30° (8 at 32°, 5 at 36°, 4 at 24°), 20 of 20 on seeds 10-29 at either. The Jaco's did worse
-# at 24° and 30° (8 → 6 and 7; BENCHMARKS.md)
-PLATE_QUICK_TILTED: Final = {
-    ("IIWA", "PickPlace"): math.radians(24),
-    ("Panda", "PickPlace"): math.radians(30),
-    **{(robot, "PickPlace"): PLATE_QUICK_TILT for robot in ("Jaco", "Kinova3")},
-    ("Kinova3", "Trashcan"): PLATE_QUICK_TILT,
+# Per task (robot, obstacle, objective), the Plate's tilt where it is neither `PLATE_TILT` nor
+# the arm's: with the GoalWall, PickPlace at 28° (above), the IIWA's at 24° and the Panda's at
+# 30°. At 28° the IIWA's pinch closed slowly (the finger gap 0.023 → 0.015 in 120 steps on seed
+# 9): 6 of 10, and 14 of 20 on seeds 10-29; at 24° 9 of 10 and 20 of 20 (9 at 22° and 26°, 8 at
+# 20°, 0 at 32°). The Panda: 8 → 10 of 10 at 30° (8 at 32°, 5 at 36°, 4 at 24°), 20 of 20 on
+# seeds 10-29 at either. The Jaco's did worse at 24° and 30° (8 → 6 and 7). The IIWA's Shelf
+# at the door at 28°: 3 → 10 of 10, 8 → 20 of 20 on seeds 10-29 (at 28° for all its Plate
+# tasks, its GoalWall Shelf 10 → 7 and Trashcan 10 → 8; BENCHMARKS.md)
+PLATE_TASK_TILT: Final = {
+    ("IIWA", "GoalWall", "PickPlace"): math.radians(24),
+    ("Panda", "GoalWall", "PickPlace"): math.radians(30),
+    **{(robot, "GoalWall", "PickPlace"): PLATE_QUICK_TILT for robot in ("Jaco", "Kinova3")},
+    ("Kinova3", "GoalWall", "Trashcan"): PLATE_QUICK_TILT,
+    ("IIWA", "ObjectDoor", "Shelf"): PLATE_QUICK_TILT,
 }
 DUMBBELL_TILT: Final = math.radians(58)  # about y: the fingers clear the top disc from 54°
 # then about z, the approach turned from +x towards +y: the Panda's wrist reaches the tilt
@@ -375,11 +378,8 @@ def task_script(task: Task) -> TaskScript:
         grasp, grasp_tilt = (0.0, 0.0, LYING_GRASP), _turn(2, TOPPLE_YAW)
         held_turn = _turn(0, math.pi / 2)  # the lying bar along y, as the push leaves it
     elif task.object == "Plate":
-        quick = task.obstacle == "GoalWall" and (task.robot, objective) in PLATE_QUICK_TILTED
-        tilt = (
-            PLATE_QUICK_TILTED[task.robot, objective]
-            if quick
-            else PLATE_ARM_TILT.get(task.robot, PLATE_TILT)
+        tilt = PLATE_TASK_TILT.get(
+            (task.robot, task.obstacle, objective), PLATE_ARM_TILT.get(task.robot, PLATE_TILT)
         )
         if tilt != PLATE_TILT:
             grasp_tilt = _turn(0, tilt)

@@ -244,8 +244,9 @@ def test_plate_behind_object_walls_is_pinched_by_its_goal_side_rim_or_turned_to_
     """Behind an object wall or door the IIWA and the Jaco (the Kinova3 for Push) take the Plate
     by its +y rim, the hand tilted towards −y. The others take the −y rim, some arms that rim
     turned about z towards −x (the Kinova3 20°, the Panda behind the wall 10°, the Jaco's Shelf
-    30° behind the wall and 10° at the door). The hand always tilts towards the disc's centre;
-    unturned, the object reaches as far below its origin as without the wall."""
+    30° behind the wall and 10° at the door). The hand always tilts towards the disc's centre,
+    40° (28° on the Jaco and for the IIWA's Shelf at the door); unturned, the object reaches as
+    far below its origin as without the wall."""
     turned_to_robot = {
         ("Kinova3", "ObjectWall"): 20,
         ("Kinova3", "ObjectDoor"): 20,
@@ -267,7 +268,8 @@ def test_plate_behind_object_walls_is_pinched_by_its_goal_side_rim_or_turned_to_
         c, s = np.cos(np.radians(rim)), np.sin(np.radians(rim))
         assert script.grasp == pytest.approx((0.035 * c, 0.035 * s, 0.02), abs=1e-12), task
         approach = script.grasp_tilt @ down
-        tilt = np.radians(28 if task.robot == "Jaco" else 40)
+        quick = task.robot == "Jaco" or task.name == "IIWA_Plate_ObjectDoor_Shelf"
+        tilt = np.radians(28 if quick else 40)
         expected = [-c * np.sin(tilt), -s * np.sin(tilt), -np.cos(tilt)]
         assert approach == pytest.approx(expected, abs=1e-12), task
         if rim in (90.0, -90.0):  # turned, the stem's box corners reach a little differently
