@@ -102,13 +102,15 @@ PLATE_ARM_TILT: Final = {"Jaco": PLATE_QUICK_TILT}
 # 20°, 0 at 32°). The Panda: 8 → 10 of 10 at 30° (8 at 32°, 5 at 36°, 4 at 24°), 20 of 20 on
 # seeds 10-29 at either. The Jaco's did worse at 24° and 30° (8 → 6 and 7). The IIWA's Shelf
 # at the door at 28°: 3 → 10 of 10, 8 → 20 of 20 on seeds 10-29 (at 28° for all its Plate
-# tasks, its GoalWall Shelf 10 → 7 and Trashcan 10 → 8; BENCHMARKS.md)
+# tasks, its GoalWall Shelf 10 → 7 and Trashcan 10 → 8). The Jaco's Shelf behind the wall at
+# 24°: 8 → 10 of 10, 15 → 17 of 20 on seeds 10-29 (at 20°, 2 of 10; BENCHMARKS.md)
 PLATE_TASK_TILT: Final = {
     ("IIWA", "GoalWall", "PickPlace"): math.radians(24),
     ("Panda", "GoalWall", "PickPlace"): math.radians(30),
     **{(robot, "GoalWall", "PickPlace"): PLATE_QUICK_TILT for robot in ("Jaco", "Kinova3")},
     ("Kinova3", "GoalWall", "Trashcan"): PLATE_QUICK_TILT,
     ("IIWA", "ObjectDoor", "Shelf"): PLATE_QUICK_TILT,
+    ("Jaco", "ObjectWall", "Shelf"): math.radians(24),
 }
 DUMBBELL_TILT: Final = math.radians(58)  # about y: the fingers clear the top disc from 54°
 # then about z, the approach turned from +x towards +y: the Panda's wrist reaches the tilt

@@ -245,8 +245,8 @@ def test_plate_behind_object_walls_is_pinched_by_its_goal_side_rim_or_turned_to_
     by its +y rim, the hand tilted towards −y. The others take the −y rim, some arms that rim
     turned about z towards −x (the Kinova3 20°, the Panda behind the wall 10°, the Jaco's Shelf
     30° behind the wall and 10° at the door). The hand always tilts towards the disc's centre,
-    40° (28° on the Jaco and for the IIWA's Shelf at the door); unturned, the object reaches as
-    far below its origin as without the wall."""
+    40° (28° on the Jaco and for the IIWA's Shelf at the door, 24° for the Jaco's behind the
+    wall); unturned, the object reaches as far below its origin as without the wall."""
     turned_to_robot = {
         ("Kinova3", "ObjectWall"): 20,
         ("Kinova3", "ObjectDoor"): 20,
@@ -269,7 +269,7 @@ def test_plate_behind_object_walls_is_pinched_by_its_goal_side_rim_or_turned_to_
         assert script.grasp == pytest.approx((0.035 * c, 0.035 * s, 0.02), abs=1e-12), task
         approach = script.grasp_tilt @ down
         quick = task.robot == "Jaco" or task.name == "IIWA_Plate_ObjectDoor_Shelf"
-        tilt = np.radians(28 if quick else 40)
+        tilt = np.radians(24 if task.name == "Jaco_Plate_ObjectWall_Shelf" else 28 if quick else 40)
         expected = [-c * np.sin(tilt), -s * np.sin(tilt), -np.cos(tilt)]
         assert approach == pytest.approx(expected, abs=1e-12), task
         if rim in (90.0, -90.0):  # turned, the stem's box corners reach a little differently
