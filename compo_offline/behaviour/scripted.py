@@ -118,11 +118,18 @@ DUMBBELL_YAW: Final = math.radians(30)
 # Behind the ObjectDoor the side grasp (the Dumbbell's Shelf) is turned by where the Dumbbell
 # stands: placed beyond this y, past the door opening's centre (y −0.26) from the table's near
 # side, it is taken unturned, the trailing wrist passing through the opening; turned 30°, the
-# wrist met the door's −y post (Jaco, seed 0). Nearer, it is turned `DUMBBELL_YAW`, the IIWA
-# 20° (`DOOR_NEAR_YAW`). Its four tasks, 10 seeds: 7 → 19 of 40 windows (the Jaco 4 → 10, whose
-# far placements all failed turned and its near ones unturned; the IIWA 0 → 6; BENCHMARKS.md)
+# wrist met the door's −y post (Jaco, seed 0). Nearer, it is turned as `DUMBBELL_SIDE_YAW`
+# says. Its four tasks, 10 seeds: 7 → 19 of 40 windows (the Jaco 4 → 10, whose far placements
+# all failed turned and its near ones unturned; the IIWA 0 → 6; BENCHMARKS.md)
 DOOR_FAR_Y: Final = -0.235
-DOOR_NEAR_YAW: Final = {"IIWA": math.radians(20)}
+# Per (robot, obstacle), the side grasp's turn where it is not `DUMBBELL_YAW`: the IIWA's
+# nearer the door 20° (30°: 0 of 4 near seeds; 20°: 3); the Panda's round the GoalWall (its
+# Shelf) 45°: 5 → 10 of 10, 8 → 20 of 20 on seeds 10-29 (10 at 50°, 8 at 40°; the Jaco's and
+# the Kinova3's did worse at 40°, 9 → 7 and 9 → 8; BENCHMARKS.md)
+DUMBBELL_SIDE_YAW: Final = {
+    ("IIWA", "ObjectDoor"): math.radians(20),
+    ("Panda", "GoalWall"): math.radians(45),
+}
 SHELF_PITCH: Final = math.radians(60)  # the hand towards the shelf, about x
 PLATE_SHELF_TILT: Final = math.radians(85)  # the Plate's carry into the shelf, about x
 # carried this far above the shelf's floor (default 1.5 cm). The cup 8 mm: at 1.5 cm its rim
@@ -402,10 +409,12 @@ def task_script(task: Task) -> TaskScript:
             grasp_tilt = yaw @ grasp_tilt @ yaw.T
             held_turn = yaw @ held_turn @ yaw.T
     far_grasp_tilt = None
-    if task.object == "Dumbbell" and not topple and task.obstacle == "ObjectDoor":
-        side = _turn(1, -DUMBBELL_TILT)
-        grasp_tilt = _turn(2, DOOR_NEAR_YAW.get(task.robot, DUMBBELL_YAW)) @ side
-        far_grasp_tilt = side
+    if task.object == "Dumbbell" and not topple:
+        side = _turn(1, -DUMBBELL_TILT)  # `GRASPS`' tilt before its turn
+        if (task.robot, task.obstacle) in DUMBBELL_SIDE_YAW:
+            grasp_tilt = _turn(2, DUMBBELL_SIDE_YAW[task.robot, task.obstacle]) @ side
+        if task.obstacle == "ObjectDoor":
+            far_grasp_tilt = side
     upright_hand = topple or task.object in ("Box", "Hollowbox")
     if task.obstacle in ("ObjectWall", "ObjectDoor") and upright_hand:
         grasp_tilt = _turn(1, WALL_LEAN.get(task.robot, 0.0)) @ grasp_tilt

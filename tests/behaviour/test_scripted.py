@@ -147,9 +147,9 @@ def test_dumbbell_enters_the_shelf_wrist_last() -> None:
 
 def test_dumbbell_behind_the_door_is_taken_unturned_beyond_the_openings_centre() -> None:
     """The Dumbbell's side grasp comes from the robot's side tilted 58°, turned 30° about the
-    vertical towards +y (the IIWA's 20° behind the door). Behind the door, placed beyond
-    y −0.235 (the opening's centre is at −0.26), it is not turned; elsewhere the turn does not
-    depend on where the Dumbbell stands."""
+    vertical towards +y (the IIWA's 20° behind the door, the Panda's 45° with the GoalWall).
+    Behind the door, placed beyond y −0.235 (the opening's centre is at −0.26), it is not
+    turned; elsewhere the turn does not depend on where the Dumbbell stands."""
     down = np.array([0.0, 0.0, -1.0])
 
     def approach(yaw: float) -> list[float]:
@@ -164,8 +164,9 @@ def test_dumbbell_behind_the_door_is_taken_unturned_beyond_the_openings_centre()
         assert door.grasp_tilt_at(far) @ down == pytest.approx(approach(0)), robot
         for obstacle in ("None", "ObjectWall", "GoalWall"):
             script = task_script(Task(robot, "Dumbbell", obstacle, "Shelf"))
+            yaw = 45 if (robot, obstacle) == ("Panda", "GoalWall") else 30
             for obj in (near, far):
-                assert script.grasp_tilt_at(obj) @ down == pytest.approx(approach(30)), obstacle
+                assert script.grasp_tilt_at(obj) @ down == pytest.approx(approach(yaw)), obstacle
 
 
 def test_only_the_panda_leans_behind_object_walls() -> None:
