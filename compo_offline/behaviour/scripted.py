@@ -185,21 +185,24 @@ PLATE_GOAL_RIM: Final = {
     "Jaco": ("PickPlace", "Push", "Trashcan"),
     "Kinova3": ("Push",),
 }
-# Behind an object wall or door, the Plate pinched by its −y rim (not `PLATE_GOAL_RIM`) with the
-# grasp turned about the vertical by this angle, per (robot, obstacle): the rim pinched turns
-# towards −x, the robot's side, and the trailing wrist with it. At the far end of the Plate's
-# range (x ≈ 0.15, y ≈ −0.32) the Kinova3's elbow straightened ~6 cm short of the rim (its
-# PickPlace, Trashcan and Shelf there: 33 → 59 of 60 windows at −20°; at −30° its wrist rested
-# on the door: 0 of 30); the Panda's PickPlace and Trashcan behind the wall reached the bin too
-# late there (16 → 20 of 20 at −10°; at the door the Panda fell 40 → 9 of 40 windows); the
-# Jaco's Shelf 11 → 17 of 20. Measured at 10 seeds (BENCHMARKS.md); the IIWA's Shelf, its only
-# −y rim there, gained at most 2 windows (at the door, at +10° or +20°) and is left unturned
+# Behind an object wall or door (and the Jaco's with the GoalWall), the Plate pinched by its −y rim
+# (not `PLATE_GOAL_RIM`) with the grasp turned about the vertical by this angle, per (robot,
+# obstacle): the rim pinched turns towards −x, the robot's side, and the trailing wrist with it. At
+# the far end of the Plate's range (x ≈ 0.15, y ≈ −0.32) the Kinova3's elbow straightened ~6 cm
+# short of the rim (its PickPlace, Trashcan and Shelf there: 33 → 59 of 60 windows at −20°; at −30°
+# its wrist rested on the door: 0 of 30); the Panda's PickPlace and Trashcan behind the wall reached
+# the bin too late there (16 → 20 of 20 at −10°; at the door the Panda fell 40 → 9 of 40 windows);
+# the Jaco's Shelf 11 → 17 of 20. Measured at 10 seeds (BENCHMARKS.md); the IIWA's Shelf, its only
+# −y rim there, gained at most 2 windows (at the door, at +10° or +20°) and is left unturned. The
+# Jaco's GoalWall PickPlace and Trashcan 17 → 20 of 20 at −15° (its PickPlace 18 of 20 on seeds
+# 10-29, 17 unturned; 9 of 10 at −10° and −20°, 3 at +15°)
 PLATE_RIM_YAW: Final = {
     ("Kinova3", "ObjectWall"): math.radians(-20),
     ("Kinova3", "ObjectDoor"): math.radians(-20),
     ("Panda", "ObjectWall"): math.radians(-10),
     ("Jaco", "ObjectWall"): math.radians(-30),
     ("Jaco", "ObjectDoor"): math.radians(-10),
+    ("Jaco", "GoalWall"): math.radians(-15),
 }
 # Per object, the obstacles with which the object, lifted from table 1, already moves towards the
 # goal (short of the table's far edge by its radius and the clearance) instead of straight up

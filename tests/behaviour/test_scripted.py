@@ -278,8 +278,9 @@ def test_plate_behind_object_walls_is_pinched_by_its_goal_side_rim_or_turned_to_
 
 
 def test_plate_tilt_is_28_degrees_on_the_jaco_and_for_some_goal_wall_tasks() -> None:
-    """The hand tilts 28° (not 40°) towards +y on the Jaco, and with the GoalWall for every
-    PickPlace (the IIWA's 24°, the Panda's 30°) and the Kinova3's Trashcan; elsewhere 40°."""
+    """The hand tilts 28° (not 40°) towards the disc's centre on the Jaco, and with the GoalWall
+    for every PickPlace (the IIWA's 24°, the Panda's 30°) and the Kinova3's Trashcan; elsewhere
+    40°. It pinches the −y rim, the Jaco's with the GoalWall turned 15° towards −x."""
     down = np.array([0.0, 0.0, -1.0])
     for task in all_tasks():
         if task.object != "Plate" or task.obstacle in ("ObjectWall", "ObjectDoor"):
@@ -292,9 +293,16 @@ def test_plate_tilt_is_28_degrees_on_the_jaco_and_for_some_goal_wall_tasks() -> 
             expected = 28.0
         if goal_wall and task.objective == "PickPlace":
             expected = {"IIWA": 24.0, "Panda": 30.0}.get(task.robot, expected)
-        approach = task_script(task).grasp_tilt @ down
-        tilt = np.degrees(np.arctan2(approach[1], -approach[2]))
+        script = task_script(task)
+        approach = script.grasp_tilt @ down
+        tilt = np.degrees(np.arctan2(np.hypot(approach[0], approach[1]), -approach[2]))
         assert tilt == pytest.approx(expected), task
+        rim = -105.0 if (task.robot, task.obstacle) == ("Jaco", "GoalWall") else -90.0
+        c, s = np.cos(np.radians(rim)), np.sin(np.radians(rim))
+        assert script.grasp == pytest.approx((0.035 * c, 0.035 * s, 0.02), abs=1e-12), task
+        assert approach[:2] == pytest.approx(
+            [-c * np.sin(np.radians(tilt)), -s * np.sin(np.radians(tilt))]
+        )
 
 
 def test_dumbbell_is_pushed_over_with_an_obstacle_except_for_the_shelf() -> None:
