@@ -244,6 +244,11 @@ TOPPLE_YAW: Final = math.radians(90)
 # rim: its 9 tasks 32 of 90 windows, 51 at 1 cm below, 0 at 1.5 cm above, 5 at 2 cm below
 PUSH_BACK: Final = 0.075
 PUSH_HEIGHT: Final = -0.01
+# Per (robot, obstacle), the push's height where it is not `PUSH_HEIGHT`: the Panda's at the door
+# level with the disc's centre (its Trashcan 8 → 10 of 10, 18 → 20 of 20 on seeds 10-29, its
+# PickPlace and Push level; with the GoalWall its PickPlace and Trashcan fell 7 → 6 that way,
+# and at 2 cm below every pushed-over task of the Jaco and the Panda probed did worse)
+PUSH_HEIGHTS: Final = {("Panda", "ObjectDoor"): 0.0}
 # how far from the push's line the hand may stray, across it (in height 1.5 cm) and still push:
 # at 1.5 cm the Panda's hand, lagging, left the push and the Dumbbell fell back upright
 PUSH_ACROSS: Final = 0.025
@@ -764,7 +769,8 @@ def _topple_target(
     up = math.copysign(1.0, rotation[2, 2])  # the Dumbbell is the same either way up
     top = obj + rotation @ np.array([0.0, 0.0, up * DUMBBELL_TOP])
     push = push_direction(script.task.robot)
-    push_from = top - PUSH_BACK * push + np.array([0.0, 0.0, PUSH_HEIGHT])
+    height = PUSH_HEIGHTS.get((script.task.robot, script.task.obstacle), PUSH_HEIGHT)
+    push_from = top - PUSH_BACK * push + np.array([0.0, 0.0, height])
     if abs(rotation[2, 2]) < UPRIGHT:
         return np.array([site[0], site[1], top[2] + HOVER])
     off = site - push_from

@@ -327,26 +327,33 @@ def test_dumbbell_is_pushed_over_with_an_obstacle_except_for_the_shelf() -> None
             assert script.carry_z < lift_limit - 0.02
 
 
-@pytest.mark.parametrize(("robot", "turn"), [("IIWA", 0.0), ("Kinova3", 20.0)])
-def test_topple_pushes_the_top_disc_along_y_or_turned_towards_x(robot: str, turn: float) -> None:
+@pytest.mark.parametrize(
+    ("robot", "obstacle", "turn", "height"),
+    [("IIWA", "GoalWall", 0.0, -0.01), ("Kinova3", "GoalWall", 20.0, -0.01),
+     ("Panda", "ObjectDoor", 0.0, 0.0)],
+)  # fmt: skip
+def test_topple_pushes_the_top_disc_along_y_or_turned_towards_x(
+    robot: str, obstacle: str, turn: float, height: float
+) -> None:
     """The push's waypoints on hand-built states: beside the top disc (7.5 cm back from it
-    along the push, 1 cm below its centre), then 3 cm past it; a falling Dumbbell is left
-    alone. The push is along +y, the Kinova3's turned 20° towards +x."""
-    script = task_script(Task(robot, "Dumbbell", "GoalWall", "PickPlace"))
+    along the push, 1 cm below its centre, the Panda's at the door level with it), then 3 cm
+    past it; a falling Dumbbell is left alone. The push is along +y, the Kinova3's turned 20°
+    towards +x."""
+    script = task_script(Task(robot, "Dumbbell", obstacle, "PickPlace"))
     push = np.array([np.sin(np.radians(turn)), np.cos(np.radians(turn)), 0.0])
     obj = np.array([0.1, -0.3, 0.872])
     top = obj + np.array([0.0, 0.0, 0.045])
-    beside = top - 0.075 * push + np.array([0.0, 0.0, -0.01])
+    beside = top - 0.075 * push + np.array([0.0, 0.0, height])
     above = beside + np.array([0.0, 0.0, 0.06])
     upright, upside_down = np.eye(3), _turn(0, np.pi)
     for rotation in (upright, upside_down):
-        far = np.array([0.0, -0.1, above[2] + 0.005])
+        far = np.array([0.1, -0.5, above[2] + 0.005])  # beyond an object wall's plane
         assert _topple_target(script, obj, rotation, far) == pytest.approx(above)
         near = beside + np.array([0.003, 0.0, 0.03])
         assert _topple_target(script, obj, rotation, near) == pytest.approx(beside)
         pushing = beside + 0.02 * push
         assert _topple_target(script, obj, rotation, pushing) == pytest.approx(
-            top + 0.03 * push + np.array([0, 0, -0.01])
+            top + 0.03 * push + np.array([0, 0, height])
         )
     falling = _turn(0, np.radians(-50))
     site = np.array([0.1, -0.28, 0.93])
