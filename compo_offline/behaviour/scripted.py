@@ -135,6 +135,12 @@ PLATE_SHELF_TILT: Final = math.radians(85)  # the Plate's carry into the shelf, 
 # carried this far above the shelf's floor (default 1.5 cm). The cup 8 mm: at 1.5 cm its rim
 # caught the shelf's bottom block edge on 3 of 10 IIWA seeds; at 8 mm on none (BENCHMARKS.md)
 SHELF_CLEARANCE: Final = {"Hollowbox": 0.008}
+# Per (robot, object, obstacle), where it is neither: the Jaco's Box round the GoalWall 3.5 cm.
+# At 1.5 cm its gripper base met the shelf's top block with its wrist and forearm on the wall,
+# the Box 3 mm short of inside (seed 1): 2 of 10, 2 of 20 on seeds 10-29; at 3.5 cm 10 of 10
+# and 20 of 20 (5 at 2.5 cm, 0 at 5 cm). At 3.5 cm for every Box and cup Shelf, 28 of the 32
+# fell to 4-7 of 10 (BENCHMARKS.md)
+SHELF_TASK_CLEARANCE: Final = {("Jaco", "Box", "GoalWall"): 0.035}
 DUMBBELL_SHELF_YAW: Final = math.radians(90)  # about z: the tilted wrist trails away from the shelf
 MAX_STEP: Final = 0.03  # metres of site motion asked for in one step, at most
 MAX_TURN: Final = 0.05  # radians of hand rotation asked for in one step, at most
@@ -454,7 +460,10 @@ def task_script(task: Task) -> TaskScript:
             # the fingers level, towards the shelf: the disc along them goes in flat, as a tray
             carry_tilt = _turn(0, PLATE_SHELF_TILT)
         below = _reach_below(shape, grasp, carry_tilt @ grasp_tilt.T @ held_turn, exact)
-        carry_z = shelf_floor + SHELF_CLEARANCE.get(task.object, 0.015) + below
+        clearance = SHELF_TASK_CLEARANCE.get(
+            (task.robot, task.object, task.obstacle), SHELF_CLEARANCE.get(task.object, 0.015)
+        )
+        carry_z = shelf_floor + clearance + below
         finish = (SHELF_POS[0], SHELF_POS[1] - 0.1, carry_z)
     elif take > 0:
         release = True

@@ -135,6 +135,19 @@ def test_carried_over_the_goal_wall_it_comes_down_3_cm_past_it() -> None:
             assert target == pytest.approx([0.1, 0.18, height]), (name, y)
 
 
+def test_shelf_carry_clears_the_shelfs_floor() -> None:
+    """Into the shelf the object's lowest point is carried 1.5 cm above the shelf's floor
+    (z 0.945), the cup 8 mm, the Jaco's Box round the GoalWall 3.5 cm."""
+    for task in all_tasks():
+        if task.objective != "Shelf":
+            continue
+        script = task_script(task)
+        expected = {"Hollowbox": 0.008}.get(task.object, 0.015)
+        if (task.robot, task.object, task.obstacle) == ("Jaco", "Box", "GoalWall"):
+            expected = 0.035
+        assert script.carry_z - script.below - 0.945 == pytest.approx(expected), task
+
+
 def test_dumbbell_enters_the_shelf_wrist_last() -> None:
     """Carried into the shelf, the tilted hand points at it (+y), so its wrist trails away."""
     for robot in ("IIWA", "Panda"):
