@@ -4,13 +4,15 @@ The controller is composed from the task's elements (`task_script`):
 - object → grasp (`GRASPS`): Box between the fingers from above; Hollowbox from inside (the
   closed fingers go into the cup and open against its walls); Dumbbell's bar from the robot's
   side, the hand tilted 58° so the fingers pass under the top disc and that approach turned 30°
-  about the vertical (the Panda's wrist reaches the tilt only so), or, with an obstacle and
+  about the vertical (the Panda's wrist reaches the tilt only so; per arm and obstacle
+  `DUMBBELL_SIDE_YAW`, and unturned behind the door beyond `DOOR_FAR_Y`), or, with an obstacle and
   for every objective but the Shelf (and for the Panda's Push without one), the Dumbbell
   pushed over first (the closed hand against its top disc, along +y: `PUSH_TURN`) and its
   lying bar taken from above between the discs, the hand upright and turned across the bar
   (`TOPPLED_OBJECTIVES`); Plate: the disc's −y rim pinched with the hand tilted 40° towards +y
-  (28° on the Jaco and for some GoalWall tasks; behind an object wall or door, for some arms,
-  the +y rim with the hand tilted towards −y: `PLATE_GOAL_RIM`), where the disc turns in the
+  (28° on the Jaco, other tilts for some tasks: `PLATE_TASK_TILT`; for some arms and obstacles
+  that rim turned towards the robot, `PLATE_RIM_YAW`; behind an object wall or door, for some
+  arms, the +y rim with the hand tilted towards −y: `PLATE_GOAL_RIM`), where the disc turns in the
   fingers until it lies along them (`HELD_TURN`), so it is carried tilted, and levelled for
   the shelf;
 - obstacle → route: over ObjectWall and ObjectDoor (the door's posts have no lintel) at a
@@ -107,7 +109,8 @@ PLATE_ARM_TILT: Final = {"Jaco": PLATE_QUICK_TILT}
 PLATE_TASK_TILT: Final = {
     ("IIWA", "GoalWall", "PickPlace"): math.radians(24),
     ("Panda", "GoalWall", "PickPlace"): math.radians(30),
-    **{(robot, "GoalWall", "PickPlace"): PLATE_QUICK_TILT for robot in ("Jaco", "Kinova3")},
+    ("Jaco", "GoalWall", "PickPlace"): PLATE_QUICK_TILT,
+    ("Kinova3", "GoalWall", "PickPlace"): PLATE_QUICK_TILT,
     ("Kinova3", "GoalWall", "Trashcan"): PLATE_QUICK_TILT,
     ("IIWA", "ObjectDoor", "Shelf"): PLATE_QUICK_TILT,
     ("Jaco", "ObjectWall", "Shelf"): math.radians(24),
@@ -242,7 +245,8 @@ DUMBBELL_TOP: Final = 0.045  # the top disc's centre above the Dumbbell's origin
 # at 0). The other arms did worse turned (the Jaco's 9: 68 → 30 at 20°, 0 at −15°; BENCHMARKS.md)
 PUSH_TURN: Final = {"Kinova3": math.radians(20)}
 # the hand turned about the vertical for the push, so that it is turned across the bar that
-# the push lays along +y before it comes to take it (the arms turn the hand ~0.006 rad a step)
+# the push lays along +y (the Kinova3's 20° off it) before it comes to take it (the arms turn
+# the hand ~0.006 rad a step)
 TOPPLE_YAW: Final = math.radians(90)
 # the closed fingers' site beside the top disc's rim, this far back from its centre and this far
 # below it, so that the fingers press on the disc's edge above their tips (FINGER_REACH below the
@@ -406,7 +410,7 @@ def task_script(task: Task) -> TaskScript:
         )
         if tilt != PLATE_TILT:
             grasp_tilt = _turn(0, tilt)
-            # the disc taken to lie along the fingers, as measured at 40° (not measured at 28°)
+            # the disc taken to lie along the fingers, as measured at 40° (not at the other tilts)
             held_turn = _turn(0, tilt - math.pi / 2)
         if task.obstacle in ("ObjectWall", "ObjectDoor") and objective in PLATE_GOAL_RIM.get(
             task.robot, ()
