@@ -20,7 +20,8 @@ The controller is composed from the task's elements (`task_script`):
   back 12° there, so that its forearm, which trails the hand, clears the wall's top); over the
   GoalWall's top for PickPlace and Trashcan (round its end the tilted grasps' trailing wrists
   meet the wall, and the detour lies at some arms' reach), around its free end for Push
-  (lifting ends its episode) and the Shelf (entered low);
+  (lifting ends its episode) and the Shelf (entered low), passed inside the arm's reach
+  (`site_reach`, solved on the kinematic copy below: `PASS_INSIDE_REACH`);
 - objective → finish: PickPlace lowers the object into table 2 and holds it there; Trashcan
   opens over the can (the Hollowbox, which does not come off the fingers, is lowered into it);
   Shelf carries the object at the opening's height, the hand tilted 60° towards the shelf so
@@ -40,7 +41,8 @@ arm's joint angles as atan2(sin, cos) of the proprio block. Beyond it:
 - for the Jacobian, a kinematic copy of each robot: the compiled model of the robot's
   `<robot>_Box_None_PickPlace` task, built once per robot and process. Its arm joints are set
   from the observation, then `mj_kinematics`, `mj_comPos` and `mj_jacSite` give the grip site's
-  Jacobian and rotation, which only the arm's kinematics decide. No env's model or data is read.
+  Jacobian and rotation, which only the arm's kinematics decide (`site_reach` runs the
+  same copy from the robot's reset pose, within its joint ranges). No env's model or data is read.
 
 Actions: the site motion towards the phase's target (a position, and the hand's rotation: down,
 fingers closing along world y, turned by the grasp's or the carry's tilt) is turned into joint
@@ -144,6 +146,16 @@ SHELF_CLEARANCE: Final = {"Hollowbox": 0.008}
 # and 20 of 20 (5 at 2.5 cm, 0 at 5 cm). At 3.5 cm for every Box and cup Shelf, 28 of the 32
 # fell to 4-7 of 10 (BENCHMARKS.md)
 SHELF_TASK_CLEARANCE: Final = {("Jaco", "Box", "GoalWall"): 0.035}
+# How far inside the arm's reach (`site_reach`, at the carry's height and tilt, in the wall's
+# plane) the object passes the GoalWall's end, at least. Beyond their reach, the Kinova3's and
+# the Jaco's hands crawled out towards the pass and ran out of time. Push, at the arm's full
+# stretch on the table, 3 cm inside (the Kinova3's cup: 9 of 10 at 2 cm, 0 at 1 cm); the Shelf
+# at the reach itself (3 cm inside, the Jaco's Box Shelf 10 → 5 of 10; 7.5 mm beyond, its Plate's
+# 10 → 5; BENCHMARKS.md)
+PASS_INSIDE_REACH: Final = {"Push": 0.03, "Shelf": 0.0}
+REACH_STEP: Final = 0.005  # `site_reach` moves its target out this far once the site is on it
+REACH_TOLERANCE: Final = 0.002
+REACH_STALL: Final = 200  # `site_reach` stops after this many steps with no target reached
 DUMBBELL_SHELF_YAW: Final = math.radians(90)  # about z: the tilted wrist trails away from the shelf
 MAX_STEP: Final = 0.03  # metres of site motion asked for in one step, at most
 MAX_TURN: Final = 0.05  # radians of hand rotation asked for in one step, at most
@@ -485,7 +497,10 @@ def task_script(task: Task) -> TaskScript:
         # low, the arm passes the wall's end only with the hand well (8 cm) beyond it
         table_edge = BIN1_POS[0] + BIN1_HALF[0] - 0.015  # inside table 1's rim
         hr = shape.horizontal_radius
-        detour = min(_wall_extent("GoalWall")[1] + hr + 0.08, table_edge - hr)
+        # and inside the arm's reach at the carry's height and tilt (`PASS_INSIDE_REACH`)
+        wall_y, wall_end, _ = _wall_extent("GoalWall")
+        reach = site_reach(task.robot, wall_y, carry_z + grasp[2], carry_tilt)
+        detour = min(wall_end + hr + 0.08, table_edge - hr, reach - PASS_INSIDE_REACH[objective])
         if objective == "Shelf":
             # into the shelf beside the wall: the tilted hand's wrist trails behind the object
             finish = (detour, finish[1], finish[2])
@@ -511,35 +526,86 @@ def task_script(task: Task) -> TaskScript:
     )
 
 
-@cache
-def _kinematics(robot: str) -> tuple[Any, Any, npt.NDArray[np.int64], npt.NDArray[np.int64], int]:
-    """(model, data, arm qpos addresses, arm dof addresses, grip site id) of a copy of `robot`.
+@dataclass(frozen=True)
+class _ArmCopy:
+    """A kinematic copy of one robot: its compiled model and data, the arm joints' qpos and dof
+    addresses, their ranges, the angles at reset, and the grip site's id."""
 
-    Built once per robot and process; `site_jacobian` reuses its data (not thread-safe).
-    """
+    model: Any
+    data: Any
+    qpos: npt.NDArray[np.int64]
+    dofs: npt.NDArray[np.int64]
+    low: np.ndarray
+    high: np.ndarray
+    reset_angles: np.ndarray
+    site: int
+
+
+@cache
+def _kinematics(robot: str) -> _ArmCopy:
+    """The kinematic copy of `robot`, built once per robot and process; `site_jacobian` reuses
+    its data (not thread-safe)."""
     import mujoco
 
     from compo_offline.envs.models import compile_task
 
     model, parts = compile_task(Task(robot, "Box", "None", "PickPlace"))
     joints = [model.joint(n) for n in parts["robot"].joints]
-    qpos = np.array([j.qposadr[0] for j in joints])
-    dofs = np.array([j.dofadr[0] for j in joints])
-    site = model.site(parts["gripper"].important_sites["grip_site"]).id
-    return model, mujoco.MjData(model), qpos, dofs, site
+    low, high = np.array([model.jnt_range[j.id] for j in joints]).T
+    return _ArmCopy(
+        model,
+        mujoco.MjData(model),
+        np.array([j.qposadr[0] for j in joints]),
+        np.array([j.dofadr[0] for j in joints]),
+        low,
+        high,
+        np.asarray(parts["robot"].init_qpos, dtype=np.float64),
+        model.site(parts["gripper"].important_sites["grip_site"]).id,
+    )
 
 
 def site_jacobian(robot: str, joint_angles: npt.ArrayLike) -> tuple[np.ndarray, np.ndarray]:
     """The grip site's 6×7 Jacobian (translation rows, then rotation) and its rotation matrix."""
     import mujoco
 
-    model, data, qpos, dofs, site = _kinematics(robot)
-    data.qpos[qpos] = joint_angles
-    mujoco.mj_kinematics(model, data)
-    mujoco.mj_comPos(model, data)
-    jac = np.zeros((6, model.nv))
-    mujoco.mj_jacSite(model, data, jac[:3], jac[3:], site)
-    return jac[:, dofs], data.site_xmat[site].reshape(3, 3).copy()
+    arm = _kinematics(robot)
+    arm.data.qpos[arm.qpos] = joint_angles
+    mujoco.mj_kinematics(arm.model, arm.data)
+    mujoco.mj_comPos(arm.model, arm.data)
+    jac = np.zeros((6, arm.model.nv))
+    mujoco.mj_jacSite(arm.model, arm.data, jac[:3], jac[3:], arm.site)
+    return jac[:, arm.dofs], arm.data.site_xmat[arm.site].reshape(3, 3).copy()
+
+
+def site_reach(robot: str, y: float, height: float, tilt: np.ndarray) -> float:
+    """How far from the robot (world x) the grip site reaches at (y, `height`), the hand turned
+    by `tilt` from upright: the farthest x to which `joint_action`, run on the kinematic copy
+    from the reset pose, brings it within `REACH_TOLERANCE` and the hand within `ALIGNED`."""
+    return _site_reach(robot, round(y, 6), round(height, 6), tuple(np.round(tilt, 9).ravel()))
+
+
+@cache
+def _site_reach(robot: str, y: float, height: float, tilt: tuple[float, ...]) -> float:
+    arm = _kinematics(robot)
+    limited = arm.high > arm.low
+    target_rotation = np.array(tilt).reshape(3, 3) @ SITE_ROTATION
+    angles = arm.reset_angles.copy()
+    target = np.array([0.0, y, height])  # x 0: the near half of table 1, within every arm's reach
+    reached, stalled = -math.inf, 0
+    while stalled < REACH_STALL:
+        jac, rotation = site_jacobian(robot, angles)
+        site = arm.data.site_xpos[arm.site].copy()
+        close = math.dist(site, target) < REACH_TOLERANCE
+        if close and _angle(rotation, target_rotation) < ALIGNED:
+            reached, stalled = float(target[0]), 0
+            target[0] += REACH_STEP
+        stalled += 1
+        # the asked-for motion scaled to the error itself: the copy, unlike the env's arm, does
+        # not lag its targets, and at POSITION_GAIN times the error it would overshoot
+        action = joint_action(jac, rotation, site, target, target_rotation)
+        angles += JOINT_DELTA / POSITION_GAIN * action
+        angles[limited] = np.clip(angles[limited], arm.low[limited], arm.high[limited])
+    return reached
 
 
 def _quat_matrix(xyzw: np.ndarray) -> np.ndarray:

@@ -9,13 +9,18 @@ import numpy as np
 import pytest
 
 from compo_offline.behaviour.scripted import (
+    ALIGNED,
+    PASS_INSIDE_REACH,
     SITE_ROTATION,
     ScriptedError,
     ScriptedExpert,
+    _angle,
+    _kinematics,
     _topple_target,
     _turn,
     across_bar,
     site_jacobian,
+    site_reach,
     task_script,
 )
 from compo_offline.envs.composuite import CompoSuiteEnv
@@ -120,6 +125,59 @@ def test_waypoints_clear_the_fixtures() -> None:
             # lowered into the can, the grip site above the can's top (outside the env's test)
             origin_z = script.finish[2]
             assert origin_z < TRASHCAN_POS[2] + 0.105 < origin_z + script.grasp[2]
+
+
+def closest_site_approach(robot: str, target: np.ndarray, rotation: np.ndarray) -> float:
+    """How near the grip site comes to `target` with the hand within `ALIGNED` of `rotation`:
+    the best of 24 lightly damped Gauss-Newton solves from seeded random joint angles (a reference
+    independent of `site_reach`'s march out from the reset pose)."""
+    arm = _kinematics(robot)
+    limited = arm.high > arm.low
+    low, high = np.where(limited, arm.low, -np.pi), np.where(limited, arm.high, np.pi)
+    rng = np.random.default_rng(0)
+    best = np.inf
+    for _ in range(24):
+        angles = rng.uniform(low, high)
+        for _ in range(150):
+            jac, site_rotation = site_jacobian(robot, angles)
+            e = rotation @ site_rotation.T
+            turn = 0.5 * np.array([e[2, 1] - e[1, 2], e[0, 2] - e[2, 0], e[1, 0] - e[0, 1]])
+            error = np.concatenate([target - arm.data.site_xpos[arm.site], turn])
+            angles += jac.T @ np.linalg.solve(jac @ jac.T + 1e-4 * np.eye(6), error)
+            angles[limited] = np.clip(angles[limited], arm.low[limited], arm.high[limited])
+        _, site_rotation = site_jacobian(robot, angles)
+        if _angle(site_rotation, rotation) < ALIGNED:
+            best = min(best, float(np.linalg.norm(target - arm.data.site_xpos[arm.site])))
+    return best
+
+
+@pytest.mark.parametrize("robot", ["Jaco", "Kinova3"])
+def test_site_reach_is_the_farthest_the_hand_gets(robot: str) -> None:
+    """Upright at the table's height in the GoalWall's plane: the reach is reached, and 1 cm
+    beyond it no start gets the site within 4 mm."""
+    y, height = -0.01, 0.865
+    reach = site_reach(robot, y, height, np.eye(3))
+    assert 0.15 < reach < 0.3
+    assert closest_site_approach(robot, np.array([reach, y, height]), SITE_ROTATION) < 0.002
+    assert closest_site_approach(robot, np.array([reach + 0.01, y, height]), SITE_ROTATION) > 0.004
+
+
+def test_the_goal_walls_end_is_passed_inside_the_arms_reach() -> None:
+    """Round the GoalWall's end, Push 3 cm inside the reach at its carry, the Shelf at it; the
+    8 cm margin past the end where the arm reaches further (the IIWA's Box Push)."""
+    wall_end, wall_y = 0.11, -0.01
+    for task in all_tasks():
+        script = task_script(task)
+        if script.wall_detour_x is None:
+            continue
+        reach = site_reach(task.robot, wall_y, script.carry_z + script.grasp[2], script.carry_tilt)
+        assert script.wall_detour_x <= reach - PASS_INSIDE_REACH[task.objective] + 1e-9
+    kinova = task_script(Task("Kinova3", "Hollowbox", "GoalWall", "Push"))
+    reach = site_reach("Kinova3", wall_y, kinova.carry_z + kinova.grasp[2], np.eye(3))
+    assert kinova.wall_detour_x == pytest.approx(reach - 0.03)
+    assert kinova.wall_detour_x < wall_end + OBJECTS["Hollowbox"].horizontal_radius + 0.08
+    iiwa = task_script(Task("IIWA", "Box", "GoalWall", "Push"))
+    assert iiwa.wall_detour_x == pytest.approx(wall_end + OBJECTS["Box"].horizontal_radius + 0.08)
 
 
 def test_carried_over_the_goal_wall_it_comes_down_3_cm_past_it() -> None:
