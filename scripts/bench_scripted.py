@@ -7,9 +7,10 @@ Results are appended to a JSONL file as each pool finishes, and pairs already th
 skipped, so an interrupted run resumes. The summary prints the success rate per element
 (robot, object, obstacle, objective), every task below 90 %, and writes a per-element figure.
 
-Speed: on the first pool, one window under the expert (the expert's `act` in this process, as in
-evaluation) against one window of uniform random actions in the same pool (the anchor: bare
-`env.step` of the same tasks in the same workers).
+Speed: on 8 of the tasks, evenly spaced (every 32nd of the 256), windows under the expert (its
+`act` in this process, as in evaluation) against windows of uniform random actions in the same
+pool (the anchor: bare `env.step` of the same tasks in the same workers), three of each,
+alternating; the medians are printed.
 
 Usage: python scripts/bench_scripted.py [--seeds 10] [--tasks NAME_OR_ELEMENT ...]
     [--results runs/bench_scripted.jsonl] [--figure docs/scripted_success.png] [--summary-only]
@@ -95,19 +96,22 @@ def run_pool(tasks: list[Task], seeds: list[int], workers: int, results: Path) -
                     f.write("\n")
 
 
-def speed(tasks: list[Task], workers: int) -> tuple[float, float]:
-    """Steps per second of one window: (expert in the loop, random actions), same pool."""
+def speed(tasks: list[Task], workers: int, repeats: int = 3) -> tuple[float, float]:
+    """Steps per second of a window, the median of `repeats`: (expert in the loop, random
+    actions), same pool. The two alternate, so that a slower stretch of a shared machine
+    (one window's rate moved 2× within minutes) falls on both."""
     expert = ScriptedExpert(tasks)
     rng = np.random.default_rng(0)
     random_act = lambda obs: rng.uniform(-1, 1, (len(obs), ACTION_DIM))  # noqa: E731
-    rates = []
+    rates: dict[str, list[float]] = {"expert": [], "random": []}
     with VectorEnv(tasks, num_workers=workers) as pool:
         rollout_window(expert.act, pool, seed=0, horizon=5)  # warm-up: numba, kinematic models
-        for act in (expert.act, random_act):
-            start = time.perf_counter()
-            rollout_window(act, pool, seed=0, horizon=HORIZON)
-            rates.append(len(tasks) * HORIZON / (time.perf_counter() - start))
-    return rates[0], rates[1]
+        for _ in range(repeats):
+            for name, act in (("expert", expert.act), ("random", random_act)):
+                start = time.perf_counter()
+                rollout_window(act, pool, seed=0, horizon=HORIZON)
+                rates[name].append(len(tasks) * HORIZON / (time.perf_counter() - start))
+    return float(np.median(rates["expert"])), float(np.median(rates["random"]))
 
 
 def summarize(done: dict[tuple[str, int], bool], tasks: list[Task]) -> dict[str, float]:
