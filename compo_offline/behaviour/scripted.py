@@ -225,6 +225,13 @@ PLATE_RIM_YAW: Final = {
     ("Jaco", "ObjectDoor"): math.radians(-10),
     ("Jaco", "GoalWall"): math.radians(-15),
 }
+# With the GoalWall, Push pinches the Plate's −y rim with the grasp turned about the vertical by
+# this angle the other way, towards +x: the wrist, trailing ~13 cm towards −y, then lies past the
+# wall's end at the marker (x 0.1, y 0.13). Unturned, the IIWA's link 6 landed on the end on the
+# way there (0 of 10); turned 20°, 10 of 10 and 19 of 20 on seeds 10-29 (15°: 9 and 15, 30°: 9,
+# 40°: 1). The Jaco's and the Kinova3's do best at 10° and 15° (7 and 5 of 10), and the Panda's
+# reaches the rim too late at every turn (0; BENCHMARKS.md)
+PLATE_PUSH_RIM_YAW: Final = math.radians(20)
 # Per object, the obstacles with which the object, lifted from table 1, already moves towards the
 # goal (short of the table's far edge by its radius and the clearance) instead of straight up
 # first; never the pushed-over Dumbbell. The Plate's lift to its carry height (over the GoalWall,
@@ -424,6 +431,9 @@ def task_script(task: Task) -> TaskScript:
             grasp_tilt = _turn(0, tilt)
             # the disc taken to lie along the fingers, as measured at 40° (not at the other tilts)
             held_turn = _turn(0, tilt - math.pi / 2)
+        rim_yaw = PLATE_RIM_YAW.get((task.robot, task.obstacle))
+        if (task.obstacle, objective) == ("GoalWall", "Push"):
+            rim_yaw = PLATE_PUSH_RIM_YAW
         if task.obstacle in ("ObjectWall", "ObjectDoor") and objective in PLATE_GOAL_RIM.get(
             task.robot, ()
         ):
@@ -432,9 +442,10 @@ def task_script(task: Task) -> TaskScript:
             grasp = (-grasp[0], -grasp[1], grasp[2])
             grasp_tilt = half_turn @ grasp_tilt @ half_turn.T
             held_turn = half_turn @ held_turn @ half_turn.T
-        elif (task.robot, task.obstacle) in PLATE_RIM_YAW:
-            # the grasp turned about the vertical: the rim pinched nearer the robot's side
-            yaw = _turn(2, PLATE_RIM_YAW[task.robot, task.obstacle])
+        elif rim_yaw is not None:
+            # the grasp turned about the vertical: the rim pinched nearer the robot's side, or
+            # (the GoalWall's Push) nearer the table's far side
+            yaw = _turn(2, rim_yaw)
             grasp = tuple(yaw @ np.array(grasp))
             grasp_tilt = yaw @ grasp_tilt @ yaw.T
             held_turn = yaw @ held_turn @ yaw.T
@@ -501,6 +512,9 @@ def task_script(task: Task) -> TaskScript:
         wall_y, wall_end, _ = _wall_extent("GoalWall")
         reach = site_reach(task.robot, wall_y, carry_z + grasp[2], carry_tilt)
         detour = min(wall_end + hr + 0.08, table_edge - hr, reach - PASS_INSIDE_REACH[objective])
+        # the object clear of the end, reach or not (the Jaco's turned Plate Push: 3 of 10 with
+        # the disc's radius 2 cm over the end, where its reach would put it; 0 at 1 cm clear)
+        detour = max(detour, wall_end + hr + 0.01)
         if objective == "Shelf":
             # into the shelf beside the wall: the tilted hand's wrist trails behind the object
             finish = (detour, finish[1], finish[2])

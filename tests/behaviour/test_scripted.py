@@ -163,15 +163,18 @@ def test_site_reach_is_the_farthest_the_hand_gets(robot: str) -> None:
 
 
 def test_the_goal_walls_end_is_passed_inside_the_arms_reach() -> None:
-    """Round the GoalWall's end, Push 3 cm inside the reach at its carry, the Shelf at it; the
-    8 cm margin past the end where the arm reaches further (the IIWA's Box Push)."""
+    """Round the GoalWall's end, Push 3 cm inside the reach at its carry, the Shelf at it, but
+    never nearer the end than 1 cm past the object's radius; the 8 cm margin past the end where
+    the arm reaches further (the IIWA's Box Push)."""
     wall_end, wall_y = 0.11, -0.01
     for task in all_tasks():
         script = task_script(task)
         if script.wall_detour_x is None:
             continue
         reach = site_reach(task.robot, wall_y, script.carry_z + script.grasp[2], script.carry_tilt)
-        assert script.wall_detour_x <= reach - PASS_INSIDE_REACH[task.objective] + 1e-9
+        inside = reach - PASS_INSIDE_REACH[task.objective]
+        clear = wall_end + OBJECTS[task.object].horizontal_radius + 0.01
+        assert script.wall_detour_x <= max(inside, clear) + 1e-9
     kinova = task_script(Task("Kinova3", "Hollowbox", "GoalWall", "Push"))
     reach = site_reach("Kinova3", wall_y, kinova.carry_z + kinova.grasp[2], np.eye(3))
     assert kinova.wall_detour_x == pytest.approx(reach - 0.03)
@@ -348,6 +351,29 @@ def test_plate_behind_object_walls_is_pinched_by_its_goal_side_rim_or_turned_to_
             assert script.below == pytest.approx(no_wall.below)
 
 
+def test_plate_round_the_goal_wall_to_push_is_pinched_turned_towards_the_far_side() -> None:
+    """With the GoalWall, Push takes the Plate's −y rim turned 20° about z towards +x on every
+    arm, so that the wrist trailing the tilted hand lies past the wall's end (x 0.11) at the
+    marker; the Jaco's other GoalWall tasks keep their turn towards −x (15°)."""
+    down = np.array([0.0, 0.0, -1.0])
+    wall_end = 0.11
+    for robot in ("IIWA", "Jaco", "Kinova3", "Panda"):
+        script = task_script(Task(robot, "Plate", "GoalWall", "Push"))
+        rim = np.radians(-90.0 + 20.0)  # the pinched rim's direction from the centre, from +x
+        c, s = np.cos(rim), np.sin(rim)
+        assert script.grasp == pytest.approx((0.035 * c, 0.035 * s, 0.02), abs=1e-12), robot
+        # the hand's axis points from the rim towards the centre, so the wrist lies beyond the
+        # rim the other way: at the marker (the grip site there), past the wall's end in x
+        approach = script.grasp_tilt @ down
+        assert approach[:2] @ np.array([c, s]) < 0
+        site_at_finish = np.array(script.finish) + np.array(script.grasp)
+        wrist = site_at_finish - 0.2 * approach  # ~20 cm of hand behind the grip site
+        assert wrist[0] > wall_end + 0.03  # unturned it would be at x ≈ 0.1, inside the wall
+    jaco = task_script(Task("Jaco", "Plate", "GoalWall", "PickPlace"))
+    rim = np.radians(-90.0 - 15.0)
+    assert jaco.grasp == pytest.approx((0.035 * np.cos(rim), 0.035 * np.sin(rim), 0.02))
+
+
 def test_plate_tilt_is_28_degrees_on_the_jaco_and_for_some_goal_wall_tasks() -> None:
     """The hand tilts 28° (not 40°) towards the disc's centre on the Jaco, and with the GoalWall
     for every PickPlace (the IIWA's 24°, the Panda's 30°) and the Kinova3's Trashcan; elsewhere
@@ -368,7 +394,11 @@ def test_plate_tilt_is_28_degrees_on_the_jaco_and_for_some_goal_wall_tasks() -> 
         approach = script.grasp_tilt @ down
         tilt = np.degrees(np.arctan2(np.hypot(approach[0], approach[1]), -approach[2]))
         assert tilt == pytest.approx(expected), task
-        rim = -105.0 if (task.robot, task.obstacle) == ("Jaco", "GoalWall") else -90.0
+        rim = -90.0
+        if (task.obstacle, task.objective) == ("GoalWall", "Push"):
+            rim = -70.0
+        elif (task.robot, task.obstacle) == ("Jaco", "GoalWall"):
+            rim = -105.0
         c, s = np.cos(np.radians(rim)), np.sin(np.radians(rim))
         assert script.grasp == pytest.approx((0.035 * c, 0.035 * s, 0.02), abs=1e-12), task
         assert approach[:2] == pytest.approx(
