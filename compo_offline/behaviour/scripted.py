@@ -225,6 +225,13 @@ PLATE_RIM_YAW: Final = {
     ("Jaco", "ObjectDoor"): math.radians(-10),
     ("Jaco", "GoalWall"): math.radians(-15),
 }
+PUSH_LIFT_LIMIT: Final = BIN2_POS["Push"][2] + 0.1  # the object origin over it ends Push's episode
+# With the GoalWall, Push carries an object held by an upright hand with its origin this far
+# under `PUSH_LIFT_LIMIT`, as high as the episode allows: round the wall's end the arm's links then
+# pass it higher. 1 cm over the table, the Panda's link 5 and the Jaco's wrist met the end. Not
+# the Plate, whose tilted pinch turns away from the wall instead (`PLATE_PUSH_RIM_YAW`); carried
+# as high, the IIWA's ended 3 cm short of the marker (10 → 7 of 10; BENCHMARKS.md)
+PUSH_WALL_BELOW_LIMIT: Final = 0.015
 # With the GoalWall, Push pinches the Plate's −y rim with the grasp turned about the vertical by
 # this angle the other way, towards +x: the wrist, trailing ~13 cm towards −y, then lies past the
 # wall's end at the marker (x 0.1, y 0.13). Unturned, the IIWA's link 6 landed on the end on the
@@ -475,6 +482,8 @@ def task_script(task: Task) -> TaskScript:
     elif objective == "Push":
         bx, by, _ = BIN2_POS[objective]
         carry_z = TABLE_Z + below + 0.01
+        if task.obstacle == "GoalWall" and upright_hand:
+            carry_z = PUSH_LIFT_LIMIT - PUSH_WALL_BELOW_LIMIT
         finish = (bx, by, carry_z)
     elif objective == "Shelf":
         shelf_floor = SHELF_POS[2] + 0.145

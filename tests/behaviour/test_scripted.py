@@ -183,6 +183,24 @@ def test_the_goal_walls_end_is_passed_inside_the_arms_reach() -> None:
     assert iiwa.wall_detour_x == pytest.approx(wall_end + OBJECTS["Box"].horizontal_radius + 0.08)
 
 
+def test_pushed_round_the_goal_wall_an_upright_hands_object_is_carried_as_high_as_it_may() -> None:
+    """Push with the GoalWall: the Box, the cup and the lying Dumbbell (upright hands) are carried
+    1.5 cm under the height at which the env ends the episode; the Plate, and every object
+    without the wall, with its lowest point 1 cm over the table (0.82)."""
+    from compo_offline.envs.rewards import push_lifted
+
+    for robot in ("IIWA", "Jaco", "Kinova3", "Panda"):
+        for obj in ("Box", "Hollowbox", "Dumbbell", "Plate"):
+            script = task_script(Task(robot, obj, "GoalWall", "Push"))
+            assert script.finish[2] == script.carry_z
+            if obj == "Plate":
+                assert script.carry_z - script.below == pytest.approx(0.83)
+            else:
+                assert not push_lifted(script.carry_z) and push_lifted(script.carry_z + 0.016)
+            no_wall = task_script(Task(robot, obj, "None", "Push"))
+            assert no_wall.carry_z - no_wall.below == pytest.approx(0.83)
+
+
 def test_carried_over_the_goal_wall_it_comes_down_3_cm_past_it() -> None:
     """Over the GoalWall the held object stays at the over-wall height until its near edge is
     3 cm (the clearance) past the wall's face (y −0.01), then heads down to the carry height."""
@@ -423,7 +441,9 @@ def test_dumbbell_is_pushed_over_with_an_obstacle_except_for_the_shelf() -> None
         assert script.below == pytest.approx(0.045)
         closing = script.grasp_tilt @ SITE_ROTATION[:, 0]  # the fingers close along site x
         assert abs(closing[1]) < 1e-12 and abs(closing[0]) > 0.97
-        if task.objective == "Push":
+        if task.objective == "Push" and task.obstacle == "GoalWall":
+            assert script.carry_z == pytest.approx(lift_limit - 0.015)  # as high as it may
+        elif task.objective == "Push":
             assert script.carry_z - script.below == pytest.approx(table_top + 0.01)
             assert script.carry_z < lift_limit - 0.02
 
