@@ -192,7 +192,9 @@ HELD_GAP: Final = {"Hollowbox": 0.0008, "Plate": -0.001}
 # The Panda's forearm (link 5) sits ~9 cm behind its hand, towards the robot: reaching down
 # behind an object wall or door, it met the wall's top. The hand leans back about y (its wrist
 # towards +x), which takes the forearm past the wall (Panda Box and Hollowbox with either: 4 →
-# 16 of 16 tasks at 3 seeds; 20° and 30° leaned too far, and the other arms fail leaned)
+# 16 of 16 tasks at 3 seeds; 20° and 30° leaned too far, and the other arms fail leaned). It
+# leans so too carrying round the GoalWall's end for Push, link 5 then clearing the end (its
+# Box 0 → 10 of 10, Dumbbell 0 → 7; BENCHMARKS.md)
 WALL_LEAN: Final = {"Panda": math.radians(12)}
 # Behind an object wall or door, these arms pinch the Plate by its rim towards the goal table
 # (+y), the hand tilted towards −y, for these objectives. From the −y rim, their trailing wrists
@@ -484,6 +486,7 @@ def task_script(task: Task) -> TaskScript:
         carry_z = TABLE_Z + below + 0.01
         if task.obstacle == "GoalWall" and upright_hand:
             carry_z = PUSH_LIFT_LIMIT - PUSH_WALL_BELOW_LIMIT
+            carry_tilt = _turn(1, WALL_LEAN.get(task.robot, 0.0)) @ carry_tilt
         finish = (bx, by, carry_z)
     elif objective == "Shelf":
         shelf_floor = SHELF_POS[2] + 0.145

@@ -261,15 +261,22 @@ def test_dumbbell_behind_the_door_is_taken_unturned_beyond_the_openings_centre()
                 assert script.grasp_tilt_at(obj) @ down == pytest.approx(approach(yaw)), obstacle
 
 
-def test_only_the_panda_leans_behind_object_walls() -> None:
-    """Behind an object wall or door the Panda's hand leans back (wrist towards +x), upright
-    for the other arms and without a wall."""
+def test_only_the_panda_leans_behind_object_walls_and_pushing_round_the_goal_wall() -> None:
+    """Behind an object wall or door the Panda's hand leans back 12° (wrist towards +x) to take
+    the object, and so does its carry round the GoalWall's end for Push; upright for the other
+    arms, without a wall, and taking the object with the GoalWall."""
+    down = np.array([0.0, 0.0, -1.0])
+    lean = np.sin(np.radians(12))
     for robot in ("IIWA", "Jaco", "Kinova3", "Panda"):
         for obstacle in ("None", "ObjectWall", "ObjectDoor"):
             script = task_script(Task(robot, "Box", obstacle, "PickPlace"))
-            wrist = -(script.grasp_tilt @ np.array([0.0, 0.0, -1.0]))  # from the site
+            wrist = -(script.grasp_tilt @ down)  # from the site
             leans = robot == "Panda" and obstacle != "None"
-            assert wrist[0] == pytest.approx(np.sin(np.radians(12)) if leans else 0.0)
+            assert wrist[0] == pytest.approx(lean if leans else 0.0)
+        for obj in ("Box", "Hollowbox"):
+            script = task_script(Task(robot, obj, "GoalWall", "Push"))
+            assert -(script.grasp_tilt @ down)[0] == pytest.approx(0.0)
+            assert -(script.carry_tilt @ down)[0] == pytest.approx(lean if robot == "Panda" else 0)
 
 
 def test_upright_box_reaches_its_bottom() -> None:
