@@ -11,10 +11,10 @@ The controller is composed from the task's elements (`task_script`):
   lying bar taken from above between the discs, the hand upright and turned across the bar
   (`TOPPLED_OBJECTIVES`); Plate: the disc's −y rim pinched with the hand tilted 40° towards +y
   (28° on the Jaco, other tilts for some tasks: `PLATE_TASK_TILT`; for some arms and obstacles
-  that rim turned towards the robot, `PLATE_RIM_YAW`; behind an object wall or door, for some
-  arms, the +y rim with the hand tilted towards −y: `PLATE_GOAL_RIM`), where the disc turns in the
-  fingers until it lies along them (`HELD_TURN`), so it is carried tilted, and levelled for
-  the shelf;
+  that rim turned towards the robot, `PLATE_RIM_YAW`, and for the GoalWall's Push away from it,
+  `PLATE_PUSH_RIM_YAW`; behind an object wall or door, for some arms, the +y rim with the hand
+  tilted towards −y: `PLATE_GOAL_RIM`), where the disc turns in the fingers until it lies along
+  them (`HELD_TURN`), so it is carried tilted, and levelled for the shelf;
 - obstacle → route: over ObjectWall and ObjectDoor (the door's posts have no lintel) at a
   clearance height while the hand is on the robot's side of them (the Panda's hand leaning
   back 12° there, so that its forearm, which trails the hand, clears the wall's top); over the
@@ -27,7 +27,8 @@ The controller is composed from the task's elements (`task_script`):
   Shelf carries the object at the opening's height, the hand tilted 60° towards the shelf so
   its wrist passes under the top block (the Dumbbell, held from the side, turns its tilted hand
   about the vertical until it points into the shelf, the wrist trailing away from the block);
-  Push carries it 1 cm over the table to the marker.
+  Push carries it 1 cm over the table to the marker (round the GoalWall's end, in an upright
+  hand, as high as its episode allows, the Panda's hand leaning back as behind object walls).
 
 It keeps no state between steps: the phase (push over, reach, close, carry, finish) is decided
 from the observation alone, so an env that the pool resets in the same step needs nothing reset
@@ -227,7 +228,8 @@ PLATE_RIM_YAW: Final = {
     ("Jaco", "ObjectDoor"): math.radians(-10),
     ("Jaco", "GoalWall"): math.radians(-15),
 }
-PUSH_LIFT_LIMIT: Final = BIN2_POS["Push"][2] + 0.1  # the object origin over it ends Push's episode
+# the object origin's height over which Push's episode ends (`envs.rewards.push_lifted`)
+PUSH_LIFT_LIMIT: Final = BIN2_POS["Push"][2] + 0.1
 # With the GoalWall, Push carries an object held by an upright hand with its origin this far
 # under `PUSH_LIFT_LIMIT`, as high as the episode allows: round the wall's end the arm's links then
 # pass it higher. 1 cm over the table, the Panda's link 5 and the Jaco's wrist met the end. Not
