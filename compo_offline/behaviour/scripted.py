@@ -197,6 +197,12 @@ HELD_GAP: Final = {"Hollowbox": 0.0008, "Plate": -0.001}
 # leans so too carrying round the GoalWall's end for Push, link 5 then clearing the end (its
 # Box 0 → 10 of 10, Dumbbell 0 → 7; BENCHMARKS.md)
 WALL_LEAN: Final = {"Panda": math.radians(12)}
+# With the GoalWall, the Panda's hand leans about x (its wrist towards −y, away from the wall)
+# while it pushes the Dumbbell over and takes the lying bar: link 5, whose housing reaches 13 cm
+# towards +y, met the wall's top as the hand reached down to a bar lying 9 cm from it (seeds 1,
+# 7, 8). Its PickPlace, Push and Trashcan: 21 → 30 of 30 windows at 15° (12°: 28, 20°: 27, 8°:
+# 22, −12°: 5; BENCHMARKS.md)
+GOAL_WALL_LEAN: Final = {"Panda": math.radians(15)}
 # Behind an object wall or door, these arms pinch the Plate by its rim towards the goal table
 # (+y), the hand tilted towards −y, for these objectives. From the −y rim, their trailing wrists
 # met the door's far post (IIWA) or ran out of reach with the Plate at the far end of its range
@@ -472,6 +478,9 @@ def task_script(task: Task) -> TaskScript:
         grasp_tilt = _turn(1, WALL_LEAN.get(task.robot, 0.0)) @ grasp_tilt
     take = -1.0 if task.object == "Hollowbox" else 1.0
     carry_tilt = grasp_tilt
+    if topple and task.obstacle == "GoalWall":
+        # to push the Dumbbell over and take the lying bar, not to carry it
+        grasp_tilt = _turn(0, GOAL_WALL_LEAN.get(task.robot, 0.0)) @ grasp_tilt
     exact = topple or task.object in HELD_TURN  # turned: the bounding box overstates its reach
     below = _reach_below(shape, grasp, held_turn, exact)
     # what the carried object must clear: table 2's walls, the can, the GoalWall

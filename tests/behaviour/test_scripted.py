@@ -279,6 +279,21 @@ def test_only_the_panda_leans_behind_object_walls_and_pushing_round_the_goal_wal
             assert -(script.carry_tilt @ down)[0] == pytest.approx(lean if robot == "Panda" else 0)
 
 
+def test_the_panda_leans_away_from_the_goal_wall_to_push_over_and_take_the_dumbbell() -> None:
+    """With the GoalWall the Panda's upright hand leans 15° about x, its wrist towards −y (away
+    from the wall), to push the Dumbbell over and take the lying bar, and carries it unleaned;
+    the other arms, and the Panda with other obstacles, do not lean that way."""
+    down = np.array([0.0, 0.0, -1.0])
+    for robot in ("IIWA", "Jaco", "Kinova3", "Panda"):
+        for obstacle in ("GoalWall", "ObjectWall"):
+            for objective in ("PickPlace", "Push", "Trashcan"):
+                script = task_script(Task(robot, "Dumbbell", obstacle, objective))
+                wrist = -(script.grasp_tilt @ down)  # from the site
+                leans = robot == "Panda" and obstacle == "GoalWall"
+                assert wrist[1] == pytest.approx(-np.sin(np.radians(15)) if leans else 0.0)
+                assert (script.carry_tilt @ down)[1] == pytest.approx(0.0)
+
+
 def test_upright_box_reaches_its_bottom() -> None:
     script = task_script(Task.parse("IIWA_Box_None_PickPlace"))
     assert script.below == pytest.approx(0.03)
