@@ -9,7 +9,8 @@ The controller is composed from the task's elements (`task_script`):
   for every objective but the Shelf (and for the Panda's Push without one), the Dumbbell
   pushed over first (the closed hand against its top disc, along +y: `PUSH_TURN`) and its
   lying bar taken from above between the discs, the hand upright and turned across the bar
-  (`TOPPLED_OBJECTIVES`); Plate: the disc's −y rim pinched with the hand tilted 40° towards +y
+  (`TOPPLED_OBJECTIVES`; with the GoalWall the Panda's leaning away from it, `GOAL_WALL_LEAN`);
+  Plate: the disc's −y rim pinched with the hand tilted 40° towards +y
   (28° on the Jaco, other tilts for some tasks: `PLATE_TASK_TILT`; for some arms and obstacles
   that rim turned towards the robot, `PLATE_RIM_YAW`, and for the GoalWall's Push away from it,
   `PLATE_PUSH_RIM_YAW`; behind an object wall or door, for some arms, the +y rim with the hand
