@@ -76,6 +76,7 @@ from compo_offline.envs.models import (
     TRASHCAN_POS,
     ElementShape,
 )
+from compo_offline.envs.rewards import PUSH_LIFT_HEIGHT
 from compo_offline.errors import UserError
 from compo_offline.tasks import ACTION_DIM, Task, observation_layout
 from compo_offline.tasks import OBSTACLES as TASK_OBSTACLES  # names; models' are shapes
@@ -236,7 +237,7 @@ PLATE_RIM_YAW: Final = {
     ("Jaco", "GoalWall"): math.radians(-15),
 }
 # the object origin's height over which Push's episode ends (`envs.rewards.push_lifted`)
-PUSH_LIFT_LIMIT: Final = BIN2_POS["Push"][2] + 0.1
+PUSH_LIFT_LIMIT: Final = BIN2_POS["Push"][2] + PUSH_LIFT_HEIGHT
 # With the GoalWall, Push carries an object held by an upright hand with its origin this far
 # under `PUSH_LIFT_LIMIT`, as high as the episode allows: round the wall's end the arm's links then
 # pass it higher. 1 cm over the table, the Panda's link 5 and the Jaco's wrist met the end. Not
@@ -618,7 +619,8 @@ def site_jacobian(robot: str, joint_angles: npt.ArrayLike) -> tuple[np.ndarray, 
 def site_reach(robot: str, y: float, height: float, tilt: np.ndarray) -> float:
     """How far from the robot (world x) the grip site reaches at (y, `height`), the hand turned
     by `tilt` from upright: the farthest x to which `joint_action`, run on the kinematic copy
-    from the reset pose, brings it within `REACH_TOLERANCE` and the hand within `ALIGNED`."""
+    from the reset pose, brings it within `REACH_TOLERANCE` and the hand within `ALIGNED`.
+    A pose it cannot bring the site to even at x 0 raises `ScriptedError`."""
     return _site_reach(robot, round(y, 6), round(height, 6), tuple(np.round(tilt, 9).ravel()))
 
 
@@ -643,6 +645,11 @@ def _site_reach(robot: str, y: float, height: float, tilt: tuple[float, ...]) ->
         action = joint_action(jac, rotation, site, target, target_rotation)
         angles += JOINT_DELTA / POSITION_GAIN * action
         angles[limited] = np.clip(angles[limited], arm.low[limited], arm.high[limited])
+    if not math.isfinite(reached):
+        raise ScriptedError(
+            f"{robot}'s grip site does not reach (0, {y}, {height}) with the hand at the asked "
+            "tilt: no reach to measure"
+        )
     return reached
 
 

@@ -76,9 +76,12 @@ def push(state: RewardState) -> tuple[float, bool]:
     return max(_reach(state), r_grasp, r_approach), False
 
 
+PUSH_LIFT_HEIGHT: Final = 0.1  # above the table body, the object origin's lift that ends Push
+
+
 def push_lifted(obj_z: float) -> bool:
     """Push ends the episode once the object is lifted over 10 cm above the table body."""
-    return obj_z - BIN2_POS["Push"][2] > 0.1
+    return obj_z - BIN2_POS["Push"][2] > PUSH_LIFT_HEIGHT
 
 
 _SHELF_X: Final = (SHELF_POS[0] - 0.2, SHELF_POS[0] + 0.2)

@@ -162,6 +162,12 @@ def test_site_reach_is_the_farthest_the_hand_gets(robot: str) -> None:
     assert closest_site_approach(robot, np.array([reach + 0.01, y, height]), SITE_ROTATION) > 0.004
 
 
+def test_site_reach_of_a_height_out_of_reach_is_one_line() -> None:
+    with pytest.raises(ScriptedError, match="does not reach") as error:
+        site_reach("Jaco", -0.01, 2.5, np.eye(3))
+    assert "\n" not in str(error.value)
+
+
 def test_the_goal_walls_end_is_passed_inside_the_arms_reach() -> None:
     """Round the GoalWall's end, Push 3 cm inside the reach at its carry, the Shelf at it, but
     never nearer the end than 1 cm past the object's radius; the 8 cm margin past the end where
